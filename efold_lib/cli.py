@@ -48,6 +48,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-every", type=_positive_int, default=1, help="validate every N epochs (default 1, as the paper)")
     p.add_argument("--val-trials", type=_positive_int, default=None, help="validation trials (default 50)")
     p.add_argument("--learning-starts", type=_nonneg_int, default=None)
+    p.add_argument("--goals", choices=["human", "upstream"], default="human",
+                   help="training goals: human-like moving goals (the paper, default) or upstream's one held goal")
     p.add_argument("--threads", type=_positive_int, default=1)
     p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly after the epoch that crosses this budget")
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
@@ -61,7 +63,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     results = []
     for seed in args.seed:
         cfg = TrainConfig(reward=args.reward, algo=args.algo, seed=seed, epochs=args.epochs,
-                          eval_every=args.eval_every, threads=args.threads)
+                          eval_every=args.eval_every, threads=args.threads, human_goals=args.goals == "human")
         if args.cycles is not None:
             cfg.cycles_per_epoch = args.cycles
         if args.val_trials is not None:

@@ -142,7 +142,8 @@ class Joystick:
             return None
         d = math.remainder(a - self.center, 2 * math.pi)
         mag = min(max((abs(d) - self.deadband_rad) / (self.range_rad - self.deadband_rad), 0.0), 1.0)
-        return 0.5 + math.copysign(mag, d) * self.travel
+        half = 0.5 * self.paddle_size
+        return min(max(0.5 + math.copysign(mag, d) * self.travel, half), 1.0 - half)
 
     def angle_for(self, y: float) -> float:
         """The block angle (rad) that puts the paddle centre at ``y`` (clipped to the reachable range): the
