@@ -1,0 +1,527 @@
+"""``python -m efold_lib bench``: what the project costs on this machine, measured in one run.
+
+Every measurement runs in a **fresh interpreter** (a ``spawn`` process, one at a time), so its peak
+memory (``ru_maxrss``) is its own and one measurement's caches do not help the next. All of them
+run in one call, so their *ratios* hold on a noisy machine even when the absolute numbers move.
+
+=========================  ==================================================================================
+measurement                what is timed
+=========================  ==================================================================================
+``physics``                ``mujoco.mj_step`` x 20 substeps (one control step) on the hand model: the floor
+``physics_nstep``          the same 20 substeps as one ``mj_step(model, data, nstep=20)`` call
+``env_step``               ``EfoldBlockEnv.step`` through ``make_env`` (TimeLimit and checks included)
+``upstream_env_step``      gymnasium-robotics' ``HandManipulateBlockRotateZ-v1`` ``step``: the *before* of the
+                           environment's speed work (vectorised observation, cheaper checks)
+``reward``                 ``compute_reward`` on a HER batch of 256 goals, vectorised vs one call per sample
+``policy``                 the shipped MLP, batch 1: NumPy path vs torch path (us per call)
+``train_<recipe>``         SB3 training of each recipe after warm-up: env steps/s, gradient steps/s and the
+                           ratio to the bare environment
+``teleop_<sensor>``        the teleoperation loop's compute per step (p50/p99, ms) with each sensor, without
+``teleop_<sensor>_render`` and with the 240x240 live view rendered every step (the app's renderer, no MSAA)
+=========================  ==================================================================================
+
+``--quick`` shortens every measurement (for CI); the full bench takes about 3-4 minutes on 2 cores.
+:func:`soak` (``python -m efold_lib soak``) is the long-run check: a real-time teleoperation session that
+samples memory and loop timing every few seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from datetime import datetime, timezone
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["MEASUREMENTS", "add_cli_commands", "bench_markdown", "rss_mb", "run_bench", "run_measurement", "soak"]
+
+SUBSTEPS = 20
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def rss_mb() -> float:
+    """Current resident memory of this process (MB), from ``/proc/self/statm`` (``ru_maxrss`` elsewhere)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):  # pragma: no cover - not Linux
+        return _peak_rss_mb()
+
+
+def _rate(fn: Callable[[], Any], seconds: float, min_calls: int = 20) -> tuple[float, int]:
+    """Calls of ``fn`` per second over about ``seconds`` (after 5 warm-up calls)."""
+    for _ in range(5):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        if n >= min_calls and time.perf_counter() - t0 >= seconds:
+            break
+    return n / (time.perf_counter() - t0), n
+
+
+def _pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+# ---------------------------------------------------------------------------- measurements
+def m_physics(seconds: float) -> dict[str, Any]:
+    import mujoco
+
+    from efold_lib.env import make_env
+
+    env = make_env(reward="sparse")
+    env.reset(seed=0)
+    u = env.unwrapped
+    model, data = u.model, u.data
+    assert u.n_substeps == SUBSTEPS, u.n_substeps
+
+    def one() -> None:
+        for _ in range(SUBSTEPS):
+            mujoco.mj_step(model, data)
+
+    rate, n = _rate(one, seconds)
+    env.close()
+    return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
+
+
+def m_physics_nstep(seconds: float) -> dict[str, Any]:
+    import mujoco
+
+    from efold_lib.env import make_env
+
+    env = make_env(reward="sparse")
+    env.reset(seed=0)
+    model, data = env.unwrapped.model, env.unwrapped.data
+    rate, n = _rate(lambda: mujoco.mj_step(model, data, nstep=SUBSTEPS), seconds)
+    env.close()
+    return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
+
+
+def _env_rate(env: Any, seconds: float) -> tuple[float, int]:
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, size=(256, 20))
+    env.reset(seed=0)
+    k = [0]
+
+    def one() -> None:
+        _, _, term, trunc, _ = env.step(actions[k[0] % 256])
+        k[0] += 1
+        if term or trunc:
+            env.reset()
+
+    return _rate(one, seconds)
+
+
+def m_env_step(seconds: float) -> dict[str, Any]:
+    from efold_lib.env import make_env
+
+    env = make_env(reward="dense", max_steps=100)
+    rate, n = _env_rate(env, seconds)
+    env.close()
+    return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
+
+
+def m_upstream_env_step(seconds: float) -> dict[str, Any]:
+    import gymnasium
+    import gymnasium_robotics
+
+    gymnasium.register_envs(gymnasium_robotics)
+    env = gymnasium.make("HandManipulateBlockRotateZ-v1", max_episode_steps=100)
+    rate, n = _env_rate(env, seconds)
+    env.close()
+    return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
+
+
+def m_reward(seconds: float) -> dict[str, Any]:
+    from efold_lib.env import make_env
+
+    env = make_env(reward="dense")
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    rng = np.random.default_rng(0)
+    ach = np.repeat(obs["achieved_goal"][None], 256, axis=0)
+    des = ach.copy()
+    q = rng.normal(size=(256, 4))
+    des[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    infos = [{}] * 256
+    vec, _ = _rate(lambda: u.compute_reward(ach, des, infos), seconds / 2)
+    loop, _ = _rate(lambda: [u.compute_reward(ach[i], des[i], {}) for i in range(256)], seconds / 2, min_calls=5)
+    env.close()
+    return {"batch": 256, "vectorised_us_per_batch": 1e6 / vec, "per_sample_loop_us_per_batch": 1e6 / loop,
+            "speedup": vec / loop}
+
+
+def m_policy(seconds: float) -> dict[str, Any]:
+    import torch
+
+    from efold_lib.env import make_env
+    from efold_lib.policies import load_policy
+
+    torch.set_num_threads(1)
+    env = make_env(reward="dense")
+    obs, _ = env.reset(seed=0)
+    out: dict[str, Any] = {}
+    for name in ("best", "efold-authors"):
+        try:
+            pol = load_policy(name)
+        except Exception as exc:  # noqa: BLE001 - a missing policy is reported, not fatal
+            out[name] = {"error": str(exc).splitlines()[0]}
+            continue
+        a_np = pol.act_numpy(obs) if hasattr(pol, "act_numpy") else None
+        a_th = pol.act_torch(obs) if hasattr(pol, "act_torch") else None
+        r: dict[str, Any] = {}
+        if a_np is not None:
+            r["numpy_us"] = 1e6 / _rate(lambda: pol.act_numpy(obs), seconds / 4)[0]
+        if a_th is not None:
+            r["torch_us"] = 1e6 / _rate(lambda: pol.act_torch(obs), seconds / 4)[0]
+        if a_np is not None and a_th is not None:
+            r["max_abs_diff"] = float(np.max(np.abs(a_np - a_th)))
+            r["numpy_speedup"] = r["torch_us"] / r["numpy_us"]
+        r["act_us"] = 1e6 / _rate(lambda: pol.act(obs), seconds / 4)[0]
+        out[name] = r
+    env.close()
+    return out
+
+
+TRAIN_RECIPES: dict[str, dict[str, Any]] = {
+    "ddpg": {"algo": "ddpg"},
+    "ddpg_1to1": {"algo": "ddpg", "gradient_steps_per_cycle": 200},
+    "tqc": {"algo": "tqc"},
+    "sac": {"algo": "sac"},
+}
+"""Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes), DDPG with SB3's default ratio
+of one gradient step per env step, and the stronger recipes of :mod:`efold_lib.train`."""
+
+
+def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
+    import torch
+
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(reward="dense", seed=0, learning_starts=200, buffer_size=20_000, **TRAIN_RECIPES[recipe])
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=400, progress_bar=False)  # past learning_starts: updates run from here on
+    steps = 200 * max(1, int(round(seconds * 150 / 200 / (5 if recipe == "ddpg_1to1" else 1))))
+    n0, g0, t0 = model.num_timesteps, model._n_updates, time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False)
+    dt = time.perf_counter() - t0
+    venv.close()
+    env_sps = (model.num_timesteps - n0) / dt
+    return {"env_steps": int(model.num_timesteps - n0), "seconds": dt, "env_steps_per_s": env_sps,
+            "gradient_steps_per_s": (model._n_updates - g0) / dt,
+            "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, model.num_timesteps - n0)}
+
+
+def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
+    from efold_lib.env import make_env
+    from efold_lib.policies import load_policy
+    from efold_lib.teleop import StandInOperator, TeleopLoop, make_source
+
+    env = make_env(reward="dense", max_steps=None)
+    pol = load_policy("efold-authors")
+    src = make_source(sensor, StandInOperator(seed=0), seed=0)
+    total_ms: list[float] = []
+    render_error = None
+
+    def view(rec: Any, loop: Any) -> None:
+        nonlocal render_error
+        if render and render_error is None:
+            try:
+                env.render(camera="side", width=240, height=240, antialias=False)
+            except Exception as exc:  # noqa: BLE001 - no OpenGL: say so
+                render_error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+
+    loop = TeleopLoop(pol, src, env=env, seed=0, view=view)
+    n = max(25, int(round(seconds / 0.04 * (0.5 if render else 1.0))))
+    for _ in range(10):  # warm-up (renderer creation, first detections)
+        loop.step()
+    for _ in range(n):
+        t0 = time.perf_counter()
+        rec = loop.step()
+        total_ms.append(1000.0 * (time.perf_counter() - t0))
+        if rec.dropped:
+            loop.reset()
+    c = np.array([r.compute_ms for r in loop.records[10:]])
+    s = np.array([r.sensor_ms for r in loop.records[10:]])
+    tot = np.array(total_ms)
+    loop.close()
+    env.close()
+    out = {"steps": int(n), "compute_ms_p50": _pct(c, 50), "compute_ms_p99": _pct(c, 99),
+           "sensor_ms_p50": _pct(s, 50), "step_ms_p50": _pct(tot, 50), "step_ms_p99": _pct(tot, 99),
+           "overruns_40ms": int(np.count_nonzero(tot > 40.0))}
+    if render:
+        out["render_error"] = render_error
+    return out
+
+
+MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
+    "physics": m_physics,
+    "physics_nstep": m_physics_nstep,
+    "env_step": m_env_step,
+    "upstream_env_step": m_upstream_env_step,
+    "reward": m_reward,
+    "policy": m_policy,
+    **{f"train_{r}": (lambda s, r=r: _m_train(r, s)) for r in TRAIN_RECIPES},
+    **{f"teleop_{k}": (lambda s, k=k: _m_teleop(k, False, s)) for k in ("script", "imu", "camera")},
+    **{f"teleop_{k}_render": (lambda s, k=k: _m_teleop(k, True, s)) for k in ("script", "camera")},
+}
+"""Every measurement, by name: a function of its time budget (s) returning a dict."""
+
+BUDGET_S: dict[str, float] = {"physics": 3, "physics_nstep": 3, "env_step": 3, "upstream_env_step": 3, "reward": 2,
+                              "policy": 4, "train_ddpg": 20, "train_ddpg_1to1": 20, "train_tqc": 20, "train_sac": 20,
+                              "teleop_script": 5, "teleop_imu": 5, "teleop_camera": 5, "teleop_script_render": 5,
+                              "teleop_camera_render": 5}
+"""Seconds of timing per measurement in a full run (``--quick``: a fifth)."""
+
+
+def run_measurement(name: str, seconds: float) -> dict[str, Any]:
+    """Run one measurement in this process; adds ``peak_rss_mb`` and ``wall_s``."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    t0 = time.perf_counter()
+    out = MEASUREMENTS[name](seconds)
+    out["wall_s"] = time.perf_counter() - t0
+    out["peak_rss_mb"] = _peak_rss_mb()
+    return out
+
+
+def _machine() -> dict[str, Any]:
+    import mujoco
+    import torch
+
+    info = {"platform": platform.platform(), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        info["cpu"] = names[0] if names else platform.processor()
+    except OSError:  # pragma: no cover
+        info["cpu"] = platform.processor()
+    try:
+        info["loadavg_start"] = os.getloadavg()
+    except OSError:  # pragma: no cover
+        pass
+    return info
+
+
+def run_bench(quick: bool = False, only: list[str] | None = None, progress: Callable[[str], None] | None = None
+              ) -> dict[str, Any]:
+    """Run the measurements (all, or ``only``), each in a fresh ``spawn`` process, one after the other."""
+    names = list(MEASUREMENTS) if not only else list(only)
+    unknown = [n for n in names if n not in MEASUREMENTS]
+    if unknown:
+        raise ValueError(f"unknown measurement(s) {unknown}; choose from {', '.join(MEASUREMENTS)}")
+    scale = 0.2 if quick else 1.0
+    results: dict[str, Any] = {}
+    t0 = time.time()
+    machine = _machine()
+    for name in names:
+        budget = BUDGET_S.get(name, 3.0) * scale
+        with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+            try:
+                results[name] = pool.submit(run_measurement, name, budget).result()
+            except Exception as exc:  # noqa: BLE001 - one failed measurement is reported, the rest go on
+                results[name] = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+        if progress is not None:
+            progress(f"{name}: {_short(results[name])}")
+    try:
+        machine["loadavg_end"] = os.getloadavg()
+    except OSError:  # pragma: no cover
+        pass
+    out = {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": bool(quick),
+           "machine": machine, "results": results, "ratios": ratios(results), "elapsed_s": time.time() - t0}
+    return out
+
+
+def _short(r: dict[str, Any]) -> str:
+    keys = [k for k in ("steps_per_s", "env_steps_per_s", "compute_ms_p99", "step_ms_p99", "speedup", "peak_rss_mb")
+            if k in r]
+    if "error" in r:
+        return r["error"]
+    return ", ".join(f"{k} {r[k]:.3g}" for k in keys) if keys else json.dumps(r)[:120]
+
+
+def ratios(results: dict[str, Any]) -> dict[str, float]:
+    """The ratios that hold on a noisy machine (each from numbers of the same run)."""
+    def get(name: str, key: str) -> float:
+        v = results.get(name, {}).get(key)
+        return float(v) if isinstance(v, (int, float)) else math.nan
+
+    phys = get("physics", "steps_per_s")
+    env = get("env_step", "steps_per_s")
+    out = {"env_step_vs_physics": phys / env,  # >1: the env's Python costs on top of the physics
+           "upstream_env_step_vs_ours": env / get("upstream_env_step", "steps_per_s"),
+           "physics_nstep_speedup": get("physics_nstep", "steps_per_s") / phys}
+    for r in TRAIN_RECIPES:
+        out[f"train_{r}_vs_env"] = get(f"train_{r}", "env_steps_per_s") / env
+    return out
+
+
+def bench_markdown(res: dict[str, Any]) -> str:
+    """The bench as a Markdown table (for the README)."""
+    m = res["machine"]
+    r = res["results"]
+    rt = res["ratios"]
+    lines = [f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {m.get('cpu')} "
+             f"({m.get('cpus')} CPUs), Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
+             f"{res['created']}; load average at the start {m.get('loadavg_start')}.", "",
+             "| measurement | result | peak RSS (MB) |", "|---|---|---:|"]
+
+    def row(name: str, text: str) -> None:
+        lines.append(f"| {name} | {text} | {r.get(name, {}).get('peak_rss_mb', math.nan):.0f} |")
+
+    def val(name: str, key: str) -> float:
+        v = r.get(name, {}).get(key)
+        return float(v) if isinstance(v, (int, float)) else math.nan
+
+    row("physics", f"{val('physics', 'steps_per_s'):.0f} control steps/s (20 x mj_step, "
+                   f"{val('physics', 'us_per_step'):.0f} us each)")
+    row("physics_nstep", f"{val('physics_nstep', 'steps_per_s'):.0f} control steps/s (mj_step nstep=20)")
+    row("env_step", f"{val('env_step', 'steps_per_s'):.0f} steps/s ({val('env_step', 'us_per_step'):.0f} us); "
+                    f"physics / env = {rt['env_step_vs_physics']:.2f}")
+    row("upstream_env_step", f"{val('upstream_env_step', 'steps_per_s'):.0f} steps/s "
+                             f"({val('upstream_env_step', 'us_per_step'):.0f} us): ours is "
+                             f"{rt['upstream_env_step_vs_ours']:.2f}x faster")
+    row("reward", f"vectorised {val('reward', 'vectorised_us_per_batch'):.0f} us per 256-goal batch vs "
+                  f"{val('reward', 'per_sample_loop_us_per_batch'):.0f} us one by one "
+                  f"({val("reward", "speedup"):.0f}x faster vectorised)")
+    for name, p in r.get("policy", {}).items():
+        if isinstance(p, dict) and "numpy_us" in p:
+            lines.append(f"| policy {name}, batch 1 | NumPy {p['numpy_us']:.0f} us, torch {p['torch_us']:.0f} us "
+                         f"(NumPy {p.get('numpy_speedup', math.nan):.1f}x), `act` {p['act_us']:.0f} us | "
+                         f"{r['policy'].get('peak_rss_mb', math.nan):.0f} |")
+    for rec in TRAIN_RECIPES:
+        n = f"train_{rec}"
+        row(n, f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
+               f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
+               f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate")
+    for n in MEASUREMENTS:
+        if n.startswith("teleop_"):
+            x = r.get(n, {})
+            extra = f"; render error: {x['render_error']}" if x.get("render_error") else ""
+            row(n, f"compute p50 {val(n, 'compute_ms_p50'):.2f} / p99 {val(n, 'compute_ms_p99'):.2f} ms, whole "
+                   f"step p50 {val(n, 'step_ms_p50'):.2f} / p99 {val(n, 'step_ms_p99'):.2f} ms, "
+                   f"{x.get('overruns_40ms', 'n/a')} steps over 40 ms{extra}")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------- soak
+def soak(seconds: float = 1800.0, source: str = "camera", policy: str = "efold-authors", realtime: bool = True,
+         sample_s: float = 5.0, seed: int = 0, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """A long headless teleoperation run with the stand-in operator: memory and loop timing over time.
+
+    Every ``sample_s`` of control time it records the resident memory (MB) and the compute p50/p99 of the
+    steps since the last sample. Returns the loop's metrics plus ``samples`` and the summary numbers
+    ``rss_mb_start`` (after the first sample), ``rss_mb_end``, ``rss_growth_mb``, ``record_bytes_per_step``
+    (the memory the loop's per-step records need by design), ``p50_first``/``p50_last`` (median of the first
+    and last tenth of the samples) and ``p50_drift`` (their ratio)."""
+    from efold_lib.env import make_env
+    from efold_lib.policies import load_policy
+    from efold_lib.teleop import StandInOperator, TeleopLoop, make_source
+
+    env = make_env(reward="dense", max_steps=None)
+    src = make_source(source, StandInOperator(seed=seed), seed=seed)
+    loop = TeleopLoop(load_policy(policy), src, env=env, seed=seed)
+    per = max(1, int(round(sample_s / 0.04)))
+    n_samples = max(1, int(round(seconds / (per * 0.04))))
+    samples: list[dict[str, float]] = []
+    t_start = time.perf_counter()
+    for i in range(n_samples):
+        k0 = len(loop.records)
+        loop.run(per * 0.04, realtime=realtime)
+        c = np.array([r.compute_ms for r in loop.records[k0:]])
+        samples.append({"t": len(loop.records) * 0.04, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
+                        "p50": _pct(c, 50), "p99": _pct(c, 99), "overruns": int(np.count_nonzero(c > 40.0))})
+        if not loop.running and loop.stopped_reason:
+            break
+        if progress is not None and (i + 1) % max(1, n_samples // 20) == 0:
+            s = samples[-1]
+            progress(f"t {s['t']:.0f} s: rss {s['rss_mb']:.1f} MB, p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms")
+    m = loop.metrics()
+    loop.close()
+    env.close()
+    rss = np.array([s["rss_mb"] for s in samples])
+    p50 = np.array([s["p50"] for s in samples])
+    tenth = max(1, len(samples) // 10)
+    steps = m["steps"]
+    m.update({
+        "samples": samples, "sample_s": per * 0.04,
+        "rss_mb_start": float(rss[0]), "rss_mb_end": float(rss[-1]), "rss_mb_max": float(rss.max()),
+        "rss_growth_mb": float(rss[-1] - rss[0]),
+        "rss_growth_bytes_per_step": float((rss[-1] - rss[0]) * 2**20 / max(1, steps - per)),
+        "p50_first": float(np.median(p50[:tenth])), "p50_last": float(np.median(p50[-tenth:])),
+        "p50_drift": float(np.median(p50[-tenth:]) / np.median(p50[:tenth])),
+        "policy": policy, "realtime": bool(realtime), "wall_s": time.perf_counter() - t_start,
+    })
+    return m
+
+
+# ---------------------------------------------------------------------------- CLI
+def add_cli_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="measure physics, env, policy, training and teleop costs in one run")
+    p.add_argument("--json", type=Path, default=None, help="write the results to this JSON file")
+    p.add_argument("--markdown", type=Path, default=None, help="also write the Markdown table to this file")
+    p.add_argument("--quick", action="store_true", help="a fifth of the timing budget (for CI)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help=f"only these: {', '.join(MEASUREMENTS)}")
+    p.set_defaults(func=_cmd_bench)
+
+    q = sub.add_parser("soak", help="long real-time teleoperation run: memory and loop timing over time")
+    q.add_argument("--seconds", type=float, default=1800.0)
+    q.add_argument("--source", choices=("script", "imu", "camera"), default="camera")
+    q.add_argument("--policy", default="efold-authors")
+    q.add_argument("--sample", type=float, default=5.0, help="seconds of control time between samples")
+    q.add_argument("--fast", action="store_true", help="no real-time pacing")
+    q.add_argument("--json", type=Path, default=None)
+    q.set_defaults(func=_cmd_soak)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from efold_lib.cli import CliError
+    from efold_lib.teleop.measure import write_json
+
+    if args.only:
+        bad = [n for n in args.only if n not in MEASUREMENTS]
+        if bad:
+            raise CliError(f"unknown measurement(s) {', '.join(bad)}; choose from {', '.join(MEASUREMENTS)}")
+    res = run_bench(quick=args.quick, only=args.only, progress=lambda s: print(s, file=sys.stderr))
+    if args.json is not None:
+        write_json(args.json, res)
+    md = bench_markdown(res) if not args.only else json.dumps(res["results"], indent=1)
+    if args.markdown is not None:
+        args.markdown.write_text(md, encoding="utf-8")
+    print(md)
+    return 0
+
+
+def _cmd_soak(args: argparse.Namespace) -> int:
+    from efold_lib.cli import CliError
+    from efold_lib.teleop.measure import write_json
+
+    if not (math.isfinite(args.seconds) and args.seconds > 0) or not (math.isfinite(args.sample) and args.sample > 0):
+        raise CliError("--seconds and --sample must be positive numbers")
+    res = soak(args.seconds, args.source, args.policy, realtime=not args.fast, sample_s=args.sample,
+               progress=lambda s: print(s, file=sys.stderr))
+    if args.json is not None:
+        write_json(args.json, res)
+    keys = ("steps", "loop_ms_p50", "loop_ms_p99", "overruns", "late_steps", "rss_mb_start", "rss_mb_end",
+            "rss_growth_mb", "rss_growth_bytes_per_step", "p50_first", "p50_last", "p50_drift", "dropped")
+    print(json.dumps({k: res.get(k) for k in keys}))
+    return 0
