@@ -402,7 +402,7 @@ def bench_markdown(res: dict[str, Any]) -> str:
                              f"{rt['upstream_env_step_vs_ours']:.2f}x faster")
     row("reward", f"vectorised {val('reward', 'vectorised_us_per_batch'):.0f} us per 256-goal batch vs "
                   f"{val('reward', 'per_sample_loop_us_per_batch'):.0f} us one by one "
-                  f"({val("reward", "speedup"):.0f}x faster vectorised)")
+                  f"({val('reward', 'speedup'):.0f}x faster vectorised)")
     for name, p in r.get("policy", {}).items():
         if isinstance(p, dict) and "numpy_us" in p:
             lines.append(f"| policy {name}, batch 1 | NumPy {p['numpy_us']:.0f} us, torch {p['torch_us']:.0f} us "

@@ -129,6 +129,26 @@ def rotation_distance(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
 
 
+def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
+    """:func:`rotation_distance` of two single quaternions with float math (the per-step path: NumPy's per-call
+    overhead on 4-element arrays costs more than the arithmetic)."""
+    a0, a1, a2, a3 = a.tolist()
+    b0, b1, b2, b3 = b.tolist()
+    na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
+    dot = abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
+    return 2.0 * math.acos(min(dot, 1.0))
+
+
+def _yaw_scalar(q: np.ndarray) -> float:
+    w, x, y, z = q.tolist()
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _wrap_scalar(x: float) -> float:
+    return math.pi - (math.pi - x) % (2.0 * math.pi)
+
+
 def wrap_angle(x: float | np.ndarray) -> np.ndarray:
     """Map angles (rad) to (-pi, pi]."""
     x = np.asarray(x, dtype=np.float64)
@@ -254,12 +274,21 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
     # ------------------------------------------------------------------ rewards
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any = None) -> np.ndarray:
         """Reward for (batches of) achieved and desired goals, ``(..., 7)`` each; see the module docstring."""
+        ag, dg = np.asarray(achieved_goal), np.asarray(desired_goal)
+        if ag.ndim == 1 and dg.ndim == 1:  # one goal: the same float math as env.step, bit for bit
+            return self._reward_of_distance(_distance_scalar(ag[3:7].astype(np.float64), dg[3:7].astype(np.float64)))
         d = rotation_distance(np.asarray(achieved_goal)[..., 3:7], np.asarray(desired_goal)[..., 3:7])
         if self.reward == "sparse":
             r = -(d >= SPARSE_THRESHOLD).astype(np.float64)
         else:
             r = -d + self.dense_bonus * (d < DENSE_THRESHOLD)
         return r if r.ndim else float(r)
+
+    def _reward_of_distance(self, d: float) -> float:
+        """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad)."""
+        if self.reward == "sparse":
+            return -1.0 if d >= SPARSE_THRESHOLD else 0.0
+        return -d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
 
     def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> bool:
         if not isinstance(info, dict):
@@ -361,7 +390,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
 
     # ------------------------------------------------------------------ step
     def _warning_counts(self) -> tuple[int, ...]:
-        return tuple(int(self.data.warning[w].number) for w in _DIVERGENCE_WARNINGS)
+        w = self.data.warning
+        return tuple([w[i].number for i in _DIVERGENCE_WARNINGS])
 
     def _validate_action(self, action: Any) -> np.ndarray:
         try:
@@ -370,7 +400,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             raise ValueError(f"action must be a numeric array of shape ({N_ACTIONS},), got {type(action).__name__}") from None
         if a.shape != (N_ACTIONS,):
             raise ValueError(f"action must have shape ({N_ACTIONS},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action has non-finite entries at {np.flatnonzero(~np.isfinite(a)).tolist()}")
         return np.clip(a, -1.0, 1.0)
 
@@ -381,7 +411,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         mujoco.mj_step(self.model, d, nstep=self.n_substeps)
         self._t += 1
         counts = self._warning_counts()
-        diverged = counts != self._warnings or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+        diverged = counts != self._warnings or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
         self._warnings = counts
         if diverged:
             logger.warning(
@@ -390,31 +420,33 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         obs = self._get_obs()
         achieved = obs["achieved_goal"]
         step_goal, step_goal_angle = self.goal, self._goal_angle
-        yaw = float(quat_yaw(achieved[3:]))
-        self._angle += float(wrap_angle(yaw - self._yaw))
+        yaw = _yaw_scalar(achieved[3:])
+        self._angle += _wrap_scalar(yaw - self._yaw)
         self._yaw = yaw
         dropped = (not diverged) and self.block_height < self.drop_height
-        reward = float(self.compute_reward(achieved, step_goal))
+        dist = _distance_scalar(achieved[3:], step_goal[3:])
+        reward = self._reward_of_distance(dist)
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:
             self._goal_from_source(self._t)
         obs["desired_goal"] = self.goal.copy()
-        info = self._info(achieved, step_goal, step_goal_angle, dropped, diverged)
+        info = self._info(achieved, step_goal, step_goal_angle, dropped, diverged, dist)
         terminated = bool(ends)
         truncated = self.compute_truncated(achieved, self.goal, info)
         return obs, reward, terminated, truncated, info
 
     def _info(
-        self, achieved: np.ndarray, goal: np.ndarray, goal_angle: float, dropped: bool, diverged: bool
+        self, achieved: np.ndarray, goal: np.ndarray, goal_angle: float, dropped: bool, diverged: bool,
+        distance: float | None = None,
     ) -> dict[str, Any]:
-        d = float(rotation_distance(achieved[3:], goal[3:]))
+        d = _distance_scalar(achieved[3:], goal[3:]) if distance is None else distance
         return {
             "is_success": float(d < self.success_threshold),
             "angle": self._angle,
             "goal_angle": self._goal_angle,
             "step_goal_angle": goal_angle,
             "rotation_error": d,
-            "z_error": float(wrap_angle(self._yaw - goal_angle)),
+            "z_error": _wrap_scalar(self._yaw - goal_angle),
             "dropped": bool(dropped),
             "diverged": bool(diverged),
             "step": self._t,
