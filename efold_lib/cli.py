@@ -17,6 +17,13 @@ class CliError(Exception):
     """A user error: reported as one line, exit status 2."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr (exit status 2), not the usage block."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"error: {self.prog}: {message} (see --help)\n")
+
+
 def int_at_least(minimum: int) -> Callable[[str], int]:
     """An argparse type: an integer >= ``minimum`` (a clear message otherwise)."""
 
@@ -30,6 +37,19 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (a clear message otherwise)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
 
 
 _positive_int = int_at_least(1)
@@ -51,7 +71,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goals", choices=["human", "upstream"], default="human",
                    help="training goals: human-like moving goals (the paper, default) or upstream's one held goal")
     p.add_argument("--threads", type=_positive_int, default=1)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly after the epoch that crosses this budget")
+    p.add_argument("--max-minutes", type=positive_float, default=None, help="stop cleanly after the epoch that crosses this budget")
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_train)
@@ -91,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     from importlib import import_module
     from importlib.util import find_spec
 
-    parser = argparse.ArgumentParser(prog="python -m efold_lib", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="python -m efold_lib", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for add in COMMANDS:
         add(sub)

@@ -312,8 +312,11 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
     def set_goal(self, angle: float) -> dict[str, np.ndarray]:
         """Set the end-effect goal (z angle, rad) for the next step; returns the updated observation.
 
-        Raises ``ValueError`` for a non-finite or non-numeric angle (it never reaches the goal).
+        Raises ``ValueError`` for a non-finite or non-numeric angle, text and booleans included (it never
+        reaches the goal).
         """
+        if isinstance(angle, (str, bytes, bool, np.bool_)):
+            raise ValueError(f"goal angle must be a finite number, got {angle!r}")
         try:
             value = float(angle)
         except (TypeError, ValueError):

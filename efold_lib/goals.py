@@ -759,6 +759,11 @@ def _parse_float(text: str) -> float | None:
         return None
 
 
+MAX_GOAL_ABS = 1e3
+"""Largest goal magnitude (rad) a goal file may hold, as the teleoperation safety layer's ``max_abs``: beyond it a
+value is a unit mix-up or garbage, not an operator's angle."""
+
+
 def load_csv(path: PathLike) -> Recorded:
     """Read a goal CSV written by :func:`save_csv` (or compatible) into a :class:`Recorded`.
 
@@ -771,7 +776,7 @@ def load_csv(path: PathLike) -> Recorded:
 
     Angles are in radians, one per 0.04 s step; steps must be integers
     ``0, 1, 2, ...`` in order.  Any problem (empty file, non-numeric field,
-    NaN/inf, wrong column count, missing/out-of-order/repeated step) raises a
+    NaN/inf, an absurd angle beyond ``MAX_GOAL_ABS``, wrong column count, missing/out-of-order/repeated step) raises a
     ``ValueError`` whose message names the file and the line number.
     """
     p = Path(path)
@@ -820,5 +825,7 @@ def load_csv(path: PathLike) -> Recorded:
             raise ValueError(f"{where}: line {lineno}: goal {g_text!r} is not a number")
         if not math.isfinite(g):
             raise ValueError(f"{where}: line {lineno}: goal {g_text!r} is not finite")
+        if abs(g) > MAX_GOAL_ABS:
+            raise ValueError(f"{where}: line {lineno}: goal {g_text!r} is absurd (|goal| > {MAX_GOAL_ABS:g} rad)")
         goals[i] = g
     return Recorded(goals)

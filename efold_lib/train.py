@@ -378,10 +378,74 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: Path, model: Any, venv: VecNormalize, cfg: TrainConfig, state: dict[str, Any]) -> Path:
-    """Write ``checkpoint.pt`` atomically (temp file, fsync, rename); the previous one becomes ``checkpoint.prev.pt``.
+def payload_digest(payload: dict[str, Any]) -> str:
+    """SHA-256 over a checkpoint payload's content (keys, strings, numbers and tensor bytes, in sorted key order),
+    without its own ``"sha256"`` entry: a flipped bit or an edited tensor changes it."""
+    import hashlib
 
-    The file holds only tensors, numbers and strings, so it loads with ``torch.load(weights_only=True)``.
+    h = hashlib.sha256()
+
+    def feed(x: Any) -> None:
+        if isinstance(x, dict):
+            for k in sorted(x, key=str):
+                if k in ("sha256", "path"):
+                    continue
+                h.update(b"k" + str(k).encode())
+                feed(x[k])
+        elif isinstance(x, (list, tuple)):
+            h.update(b"l%d" % len(x))
+            for v in x:
+                feed(v)
+        elif isinstance(x, th.Tensor):
+            t = x.detach().cpu().contiguous()
+            h.update(f"t{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).numpy().tobytes())
+        else:
+            h.update(b"v" + repr(x).encode())
+
+    feed(payload)
+    return h.hexdigest()
+
+
+class CheckpointError(ValueError):
+    """A training checkpoint is truncated, foreign or fails its SHA-256 check."""
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Load one training checkpoint weights-only (no code in the file runs) and verify its SHA-256.
+
+    Raises :class:`CheckpointError` with the reason (unreadable or truncated, not an efold checkpoint, SHA-256
+    mismatch). Checkpoints written before the digest existed load with ``payload["sha256"] = None``.
+    """
+    path = Path(path)
+    try:
+        payload = th.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # truncated, foreign, or a pickle that wants to run code
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise CheckpointError(f"{path}: cannot be loaded weights-only ({type(exc).__name__}: {first[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != "efold-checkpoint-1":
+        raise CheckpointError(f"{path}: not an efold checkpoint")
+    want = payload.get("sha256")
+    if want is not None:
+        got = payload_digest(payload)
+        if got != want:
+            raise CheckpointError(f"{path}: SHA-256 mismatch (recorded {want[:16]}..., content {got[:16]}...): "
+                                  "the file was modified or corrupted")
+    else:
+        payload["sha256"] = None
+    payload["path"] = str(path)
+    return payload
+
+
+def save_checkpoint(run_dir: Path, model: Any, venv: VecNormalize, cfg: TrainConfig, state: dict[str, Any]) -> Path:
+    """Write ``checkpoint.pt`` atomically; the previous one is kept as ``checkpoint.prev.pt``.
+
+    Order of operations, so that a kill at any point leaves a loadable checkpoint: the new payload goes to a temp
+    file (fsync), the current checkpoint is hard-linked (or copied) to ``checkpoint.prev.pt`` through a temp name
+    and an atomic rename, and only then the temp file is renamed over ``checkpoint.pt``. There is no moment
+    without a complete ``checkpoint.pt`` or ``checkpoint.prev.pt``. The payload records the SHA-256 of its
+    content (:func:`payload_digest`), checked on load. It holds only tensors, numbers and strings, so it loads
+    with ``torch.load(weights_only=True)``.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -398,11 +462,18 @@ def save_checkpoint(run_dir: Path, model: Any, venv: VecNormalize, cfg: TrainCon
             for key, rms in venv.obs_rms.items()
         },
     }
+    payload["sha256"] = payload_digest(payload)
     final = run_dir / CHECKPOINT
     tmp = run_dir / (CHECKPOINT + ".new")
     _atomic_torch_save(payload, tmp)
     if final.exists():
-        os.replace(final, run_dir / PREVIOUS_CHECKPOINT)
+        prev_tmp = run_dir / (PREVIOUS_CHECKPOINT + ".new")
+        prev_tmp.unlink(missing_ok=True)
+        try:
+            os.link(final, prev_tmp)
+        except OSError:  # a file system without hard links
+            shutil.copyfile(final, prev_tmp)
+        os.replace(prev_tmp, run_dir / PREVIOUS_CHECKPOINT)
     os.replace(tmp, final)
     return final
 
@@ -417,22 +488,17 @@ def _optimizers(model: Any) -> dict[str, th.optim.Optimizer]:
 def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
     """The newest loadable checkpoint of a run (falls back to the previous one), or ``None``.
 
-    Loads weights-only: no code in the file is executed.
+    Loads weights-only (no code in the file is executed) and checks each file's SHA-256
+    (:func:`read_checkpoint`); a file that fails is reported on stdout and skipped.
     """
     for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
-        path = run_dir / name
+        path = Path(run_dir) / name
         if not path.exists():
             continue
         try:
-            payload = th.load(path, weights_only=True, map_location="cpu")
-        except Exception as exc:  # a truncated or foreign file: try the previous one
-            print(f"warning: cannot load {path} ({type(exc).__name__}: {exc}); trying the previous checkpoint")
-            continue
-        if not isinstance(payload, dict) or payload.get("format") != "efold-checkpoint-1":
-            print(f"warning: {path} is not an efold checkpoint; ignored")
-            continue
-        payload["path"] = str(path)
-        return payload
+            return read_checkpoint(path)
+        except CheckpointError as exc:  # truncated, foreign or tampered: say so, try the previous one
+            print(f"warning: {exc}; trying the previous checkpoint")
     return None
 
 
