@@ -425,30 +425,34 @@ def bench_markdown(res: dict[str, Any]) -> str:
 
 # ---------------------------------------------------------------------------- soak
 def soak(seconds: float = 1800.0, source: str = "camera", policy: str = "efold-authors", realtime: bool = True,
-         sample_s: float = 5.0, seed: int = 0, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+         sample_s: float = 5.0, seed: int = 0, max_records: int | None = 15_000,
+         progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """A long headless teleoperation run with the stand-in operator: memory and loop timing over time.
 
     Every ``sample_s`` of control time it records the resident memory (MB) and the compute p50/p99 of the
     steps since the last sample. Returns the loop's metrics plus ``samples`` and the summary numbers
     ``rss_mb_start`` (after the first sample), ``rss_mb_end``, ``rss_growth_mb``, ``record_bytes_per_step``
     (the memory the loop's per-step records need by design), ``p50_first``/``p50_last`` (median of the first
-    and last tenth of the samples) and ``p50_drift`` (their ratio)."""
+    and last tenth of the samples) and ``p50_drift`` (their ratio).
+
+    ``max_records``: the loop keeps the newest 15,000 step records (10 minutes) by default, so a long session's
+    memory is bounded; the tracking numbers then cover the last 10 minutes."""
     from efold_lib.env import make_env
     from efold_lib.policies import load_policy
     from efold_lib.teleop import StandInOperator, TeleopLoop, make_source
 
     env = make_env(reward="dense", max_steps=None)
     src = make_source(source, StandInOperator(seed=seed), seed=seed)
-    loop = TeleopLoop(load_policy(policy), src, env=env, seed=seed)
+    loop = TeleopLoop(load_policy(policy), src, env=env, seed=seed, max_records=max_records)
     per = max(1, int(round(sample_s / 0.04)))
     n_samples = max(1, int(round(seconds / (per * 0.04))))
     samples: list[dict[str, float]] = []
     t_start = time.perf_counter()
     for i in range(n_samples):
-        k0 = len(loop.records)
+        k0 = loop.k
         loop.run(per * 0.04, realtime=realtime)
-        c = np.array([r.compute_ms for r in loop.records[k0:]])
-        samples.append({"t": len(loop.records) * 0.04, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
+        c = np.array([r.compute_ms for r in loop.records[len(loop.records) - (loop.k - k0):]])
+        samples.append({"t": loop.k * 0.04, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
                         "p50": _pct(c, 50), "p99": _pct(c, 99), "overruns": int(np.count_nonzero(c > 40.0))})
         if not loop.running and loop.stopped_reason:
             break
@@ -467,6 +471,7 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: str = "efold-a
         "rss_mb_start": float(rss[0]), "rss_mb_end": float(rss[-1]), "rss_mb_max": float(rss.max()),
         "rss_growth_mb": float(rss[-1] - rss[0]),
         "rss_growth_bytes_per_step": float((rss[-1] - rss[0]) * 2**20 / max(1, steps - per)),
+        "max_records": max_records,
         "p50_first": float(np.median(p50[:tenth])), "p50_last": float(np.median(p50[-tenth:])),
         "p50_drift": float(np.median(p50[-tenth:]) / np.median(p50[:tenth])),
         "policy": policy, "realtime": bool(realtime), "wall_s": time.perf_counter() - t_start,

@@ -40,6 +40,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     pace.add_argument("--fast", dest="realtime", action="store_false", help="run as fast as possible (no sleeping)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the stand-in operator and sensors")
     p.add_argument("--max-rate", type=_positive_float, default=3.0, help="goal-rate limit (rad/s)")
+    p.add_argument("--keep-seconds", type=_positive_float, default=600.0,
+                   help="metrics cover the newest S seconds of records (memory stays bounded; default 600)")
     p.add_argument("--json", type=Path, default=None, help="write the measurements to this JSON file")
     p.set_defaults(func=_cmd_teleop)
 
@@ -71,7 +73,8 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
     try:
         m = run_session(args.source, policy, seconds=args.seconds, seed=args.seed, realtime=args.realtime,
                         csv=args.csv, log=args.log, device=args.device,
-                        safety=SafetyLayer(max_rate=args.max_rate))
+                        safety=SafetyLayer(max_rate=args.max_rate),
+                        max_records=max(1, int(round(args.keep_seconds / 0.04))))
     except SourceError as exc:
         raise CliError(str(exc)) from None
     except (OSError, ValueError) as exc:

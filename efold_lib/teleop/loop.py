@@ -83,7 +83,7 @@ class FakeClock:
             self.slept += float(seconds)
 
 
-@dataclass
+@dataclass(slots=True)
 class StepRecord:
     """One control step (angles rad, times s, compute in ms)."""
 
@@ -164,6 +164,9 @@ class TeleopLoop:
         initial_angle: the robot block's angle (and first goal) at reset (rad); ``None``: 0.
         budget_s: the real-time budget per step (s), 0.04.
         keep_actions: keep every action (for saturation and plots).
+        max_records: keep at most about this many step records (and actions), the newest (``None``: all). Long
+            sessions (a 30-minute soak) set it so that memory stays bounded; the tracking metrics then cover the
+            kept window, while step counts, overruns and safety counters cover the whole session.
     """
 
     def __init__(
@@ -179,6 +182,7 @@ class TeleopLoop:
         initial_angle: float | None = 0.0,
         budget_s: float = DT,
         keep_actions: bool = True,
+        max_records: int | None = None,
     ) -> None:
         if env is None:
             from efold_lib.env import make_env
@@ -200,6 +204,9 @@ class TeleopLoop:
         self.initial_angle = initial_angle
         self.budget_s = float(budget_s)
         self.keep_actions = keep_actions
+        if max_records is not None and (isinstance(max_records, bool) or int(max_records) < 1):
+            raise ValueError(f"max_records must be >= 1 or None, got {max_records!r}")
+        self.max_records = None if max_records is None else int(max_records)
         self._pending_events: list[str] = []
         self.reset()
 
@@ -224,6 +231,11 @@ class TeleopLoop:
         self.stopped_reason: str | None = None
         self.records: list[StepRecord] = []
         self.actions: list[np.ndarray] = []
+        self.trimmed = 0
+        """Records dropped from the front of :attr:`records` (``max_records``)."""
+        self.overrun_total = 0
+        self.dropped_any = False
+        self.diverged_any = False
         self.late_steps = 0
         self.next_deadline: float | None = None
         """Clock time by which the current step should end (real-time runs; ``None`` otherwise): a view may skip
@@ -302,6 +314,14 @@ class TeleopLoop:
             if self.keep_actions and action is not None:
                 self.actions.append(np.clip(action, -1, 1).astype(np.float32))
             self.k += 1
+            self.overrun_total += compute_ms > 1000.0 * self.budget_s
+            self.dropped_any |= dropped
+            self.diverged_any |= diverged
+            if self.max_records is not None and len(self.records) > self.max_records + 500:
+                cut = len(self.records) - self.max_records  # trim in chunks: amortised O(1) per step
+                del self.records[:cut]
+                del self.actions[:max(0, len(self.actions) - self.max_records)]
+                self.trimmed += cut
         if self.log is not None:
             self.log.write_step(rec.step, t, cmd.source, cmd.value, out.goal, self.block_angle, cmd.true_angle,
                                 saturation, out.hold, out.estop, compute_ms, events[logged:])
@@ -396,9 +416,8 @@ class TeleopLoop:
         (all steps), ``seconds`` of control time. No FFT: fit for a status line refreshed several times a second."""
         recs = self.records if last is None else self.records[-int(last):]
         c = np.fromiter((r.compute_ms for r in recs), dtype=np.float64, count=len(recs))
-        over = sum(r.compute_ms > 1000.0 * self.budget_s for r in self.records)
-        return {"p50": _percentile(c, 50), "p99": _percentile(c, 99), "overruns": int(over),
-                "seconds": len(self.records) * DT}
+        return {"p50": _percentile(c, 50), "p99": _percentile(c, 99), "overruns": int(self.overrun_total),
+                "seconds": self.k * DT}
 
     def metrics(self) -> dict[str, Any]:
         """Loop timing, tracking and safety numbers of the session so far (JSON-able)."""
@@ -406,12 +425,13 @@ class TeleopLoop:
         c = a["compute_ms"]
         out: dict[str, Any] = {
             "source": getattr(self.source, "name", None),
-            "steps": int(len(self.records)),
-            "seconds": float(len(self.records) * DT),
+            "steps": int(self.k),
+            "seconds": float(self.k * DT),
+            "window_steps": int(len(self.records)),
             "loop_ms_p50": _percentile(c, 50),
             "loop_ms_p99": _percentile(c, 99),
             "loop_ms_max": float(c.max()) if c.size else math.nan,
-            "overruns": int(np.count_nonzero(c > 1000.0 * self.budget_s)),
+            "overruns": int(self.overrun_total),
             "late_steps": int(self.late_steps),
             "budget_ms": 1000.0 * self.budget_s,
             "sensor_ms_p50": _percentile(a["sensor_ms"], 50),
@@ -420,8 +440,8 @@ class TeleopLoop:
         out.update(session_metrics(a["goal"], a["angle"], a["actions"], a["true_angle"]))
         s = self.safety
         out.update({
-            "dropped": bool(any(x.dropped for x in self.records)),
-            "diverged": bool(any(x.diverged for x in self.records)),
+            "dropped": bool(self.dropped_any),
+            "diverged": bool(self.diverged_any),
             "hold_events": int(s.hold_events),
             "hold_steps": int(np.count_nonzero(a["hold"])),
             "fresh_pct": float(100.0 * np.mean(a["fresh"])) if a["fresh"].size else math.nan,

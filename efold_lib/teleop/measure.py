@@ -57,6 +57,7 @@ def run_session(
     operator: Any = None,
     device: Any = None,
     clock: Any = None,
+    max_records: int | None = None,
     **source_kw: Any,
 ) -> dict[str, Any]:
     """One headless session; returns the metrics dict of :meth:`TeleopLoop.metrics` plus ``policy`` and ``seed``.
@@ -75,7 +76,8 @@ def run_session(
     if log is not None:
         run_log = RunLog(log, meta={"source": src.name, "policy": pol_name, "seed": seed, "seconds": seconds,
                                     "realtime": realtime})
-    loop = TeleopLoop(pol, src, env=env, safety=safety, clock=clock or MonotonicClock(), log=run_log, seed=seed)
+    loop = TeleopLoop(pol, src, env=env, safety=safety, clock=clock or MonotonicClock(), log=run_log, seed=seed,
+                      max_records=max_records)
     try:
         m = loop.run(seconds, realtime=realtime)
     finally:

@@ -1,0 +1,71 @@
+"""Tests of efold_lib.bench: the measurements run and report finite numbers; a 60-second real-time soak.
+
+No timing thresholds here (these machines are noisy): the bench's numbers go to the README, the tests check
+that every measurement runs, returns the documented keys with finite values, and that memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from efold_lib import bench
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def test_quick_bench_subset_in_fresh_processes(tmp_path):
+    res = bench.run_bench(quick=True, only=["physics", "env_step", "reward", "policy", "teleop_camera"])
+    r = res["results"]
+    assert all("error" not in v for v in r.values()), r
+    for name in ("physics", "env_step"):
+        assert _finite(r[name]["steps_per_s"]) and r[name]["steps_per_s"] > 0
+        assert _finite(r[name]["peak_rss_mb"]) and r[name]["peak_rss_mb"] > 10
+    assert _finite(res["ratios"]["env_step_vs_physics"])
+    assert r["reward"]["speedup"] > 0
+    p = r["policy"]["efold-authors"]
+    assert _finite(p["numpy_us"]) and _finite(p["torch_us"]) and p["max_abs_diff"] < 1e-4  # same actions both ways
+    t = r["teleop_camera"]
+    assert t["steps"] >= 25 and _finite(t["compute_ms_p99"]) and t["compute_ms_p50"] <= t["compute_ms_p99"]
+    md = bench.bench_markdown(res)
+    assert "| physics |" in md and "| teleop_camera |" in md
+
+
+def test_bench_training_measurement_reports_throughput():
+    out = bench.run_measurement("train_ddpg", 0.5)
+    assert out["env_steps"] >= 200 and out["env_steps_per_s"] > 0
+    assert out["gradient_steps_per_env_step"] == pytest.approx(0.2, rel=0.05)  # 40 per 2 x 100-step episodes
+
+
+def test_unknown_measurement_is_refused():
+    with pytest.raises(ValueError, match="unknown measurement"):
+        bench.run_bench(only=["warp"])
+
+
+def test_soak_60_seconds_real_time_memory_bounded():
+    res = bench.soak(60.0, source="camera", realtime=True, sample_s=5.0, max_records=500)
+    assert res["steps"] == 1500 and not res["dropped"] and len(res["samples"]) == 12
+    assert res["window_steps"] <= 1000  # the record window is bounded
+    # stated bound: less than 20 MB of growth after the first sample (a leak of one camera frame per step,
+    # 240 x 240 x 3 bytes, would be 2.4 GB)
+    assert res["rss_growth_mb"] < 20.0, res["samples"]
+    assert all(_finite(s["p50"]) for s in res["samples"]) and _finite(res["p50_drift"])
+
+
+def test_cli_bench_only_and_soak_fast(tmp_path):
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, "-m", "efold_lib", "bench", "--quick", "--only", "physics", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["results"]["physics"]["steps_per_s"] > 0
+    r = subprocess.run([sys.executable, "-m", "efold_lib", "soak", "--seconds", "2", "--fast", "--sample", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    line = json.loads(r.stdout.strip().splitlines()[-1])
+    assert line["steps"] == 50 and line["dropped"] is False
