@@ -59,7 +59,8 @@ _nonneg_int = int_at_least(0)
 # ---------------------------------------------------------------------------- train
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train DDPG+HER (or TQC/SAC) policies; resumable; several seeds in one call")
-    p.add_argument("--reward", choices=["dense", "sparse"], default="dense")
+    p.add_argument("--reward", choices=["dense", "sparse"], nargs="+", default=["dense"],
+                   help="one or more rewards (with several seeds: every reward x seed is one run)")
     p.add_argument("--algo", choices=["ddpg", "tqc", "sac"], default="ddpg")
     p.add_argument("--epochs", type=_positive_int, default=200, help="epochs of 50 cycles x 2 episodes (10,000 env steps)")
     p.add_argument("--seed", type=_nonneg_int, nargs="+", default=[0], help="one or more seeds, trained one after the other")
@@ -71,6 +72,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goals", choices=["human", "upstream"], default="human",
                    help="training goals: human-like moving goals (the paper, default) or upstream's one held goal")
     p.add_argument("--threads", type=_positive_int, default=1)
+    p.add_argument("--envs", type=_positive_int, default=1,
+                   help="environments per run, stepped in parallel processes (SubprocVecEnv); must divide 2")
+    p.add_argument("--workers", type=_positive_int, default=1, help="runs trained side by side (default 1: in turn)")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')")
+    p.add_argument("--ray-address", default=None, help="join this Ray cluster ('auto', 'ray://HEAD:10001')")
     p.add_argument("--max-minutes", type=positive_float, default=None, help="stop cleanly after the epoch that crosses this budget")
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
     p.add_argument("--no-progress", action="store_true")
@@ -78,25 +85,45 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from efold_lib.train import TrainConfig, ship, train
+    from efold_lib.train import TrainConfig, ship, sweep
 
-    results = []
-    for seed in args.seed:
-        cfg = TrainConfig(reward=args.reward, algo=args.algo, seed=seed, epochs=args.epochs,
-                          eval_every=args.eval_every, threads=args.threads, human_goals=args.goals == "human")
-        if args.cycles is not None:
-            cfg.cycles_per_epoch = args.cycles
-        if args.val_trials is not None:
-            cfg.val_trials = cfg.val_standard_episodes = args.val_trials
-        if args.learning_starts is not None:
-            cfg.learning_starts = args.learning_starts
-        run_dir = args.out / f"{args.algo}-{args.reward}-seed{seed}"
-        result = train(cfg, run_dir, progress=not args.no_progress, max_minutes=args.max_minutes)
-        if args.ship:
-            name = args.ship if len(args.seed) == 1 else f"{args.ship}-seed{seed}"
-            ship(run_dir, name)
-        results.append({"seed": seed, "run_dir": str(run_dir), "epochs": result.epochs,
-                        "env_steps": result.env_steps, "last": result.last, "best": result.best})
+    configs = []
+    for reward in args.reward:
+        for seed in args.seed:
+            cfg = TrainConfig(reward=reward, algo=args.algo, seed=seed, epochs=args.epochs, eval_every=args.eval_every,
+                              threads=args.threads, human_goals=args.goals == "human", n_envs=args.envs)
+            if args.cycles is not None:
+                cfg.cycles_per_epoch = args.cycles
+            if args.val_trials is not None:
+                cfg.val_trials = cfg.val_standard_episodes = args.val_trials
+            if args.learning_starts is not None:
+                cfg.learning_starts = args.learning_starts
+            try:
+                cfg.validate()
+            except ValueError as exc:
+                raise CliError(str(exc)) from None
+            configs.append(cfg)
+    if args.workers == 1 and args.engine == "local" and not args.no_progress and len(configs) == 1:
+        from efold_lib.train import train
+
+        cfg = configs[0]
+        run_dir = args.out / f"{cfg.algo}-{cfg.reward}-seed{cfg.seed}"
+        r = train(cfg, run_dir, progress=True, max_minutes=args.max_minutes)
+        results = [{"reward": cfg.reward, "seed": cfg.seed, "run_dir": str(run_dir), "epochs": r.epochs,
+                    "env_steps": r.env_steps, "last": r.last, "best": r.best}]
+    else:
+        try:
+            results = sweep(configs, args.out, workers=args.workers, engine=args.engine, max_minutes=args.max_minutes,
+                            ray_address=args.ray_address,
+                            progress=lambda r: print(f"done: {r['run_dir']} epoch {r['epochs']}", file=sys.stderr))
+        except RuntimeError as exc:
+            if "needs Ray" in str(exc):
+                raise CliError(str(exc)) from None
+            raise
+    if args.ship:
+        for r in results:
+            name = args.ship if len(results) == 1 else f"{args.ship}-{r['reward']}-seed{r['seed']}"
+            ship(r["run_dir"], name)
     print(json.dumps(results, indent=2))
     return 0
 

@@ -135,6 +135,9 @@ class TrainConfig:
     """Standard single-goal episodes evaluated alongside."""
     val_seed: int = 10_000
     """First seed of the (fixed) validation trials."""
+    n_envs: int = 1
+    """Environments stepped in parallel (``SubprocVecEnv``, one process each; 1: in-process ``DummyVecEnv``). The
+    cycle's ``episodes_per_cycle`` episodes are shared out among them, like the paper's MPI workers."""
     threads: int = 1
     """torch threads of this run (two runs fill a 2-core machine)."""
 
@@ -160,9 +163,13 @@ class TrainConfig:
             raise ValueError(f"reward must be dense or sparse, got {self.reward!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {self.algo!r}")
-        for name in ("epochs", "cycles_per_epoch", "episodes_per_cycle", "episode_steps", "batch_size", "eval_every"):
+        for name in ("epochs", "cycles_per_epoch", "episodes_per_cycle", "episode_steps", "batch_size", "eval_every",
+                     "n_envs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.episodes_per_cycle % self.n_envs:
+            raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
+                             f"({self.n_envs})")
 
 
 # ---------------------------------------------------------------------------- SB3 extensions
@@ -298,7 +305,12 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
         env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False)
         return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs)
 
-    venv = DummyVecEnv([thunk])
+    if cfg.n_envs > 1:
+        from stable_baselines3.common.vec_env import SubprocVecEnv
+
+        venv: Any = SubprocVecEnv([thunk] * int(cfg.n_envs), start_method="spawn")
+    else:
+        venv = DummyVecEnv([thunk])
     venv.seed(cfg.seed)
     return VecNormalize(
         venv, norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
@@ -323,7 +335,10 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         learning_starts=cfg.learning_starts,
         batch_size=cfg.batch_size,
         gamma=cfg.gamma,
-        train_freq=(cfg.episodes_per_cycle, "episode"),
+        # one cycle = episodes_per_cycle episodes; with several envs SB3 counts vector steps (episodes have a fixed
+        # length, so the envs finish theirs together)
+        train_freq=((cfg.episodes_per_cycle, "episode") if cfg.n_envs == 1
+                    else (cfg.episode_steps * cfg.episodes_per_cycle // cfg.n_envs, "step")),
         gradient_steps=cfg.gradient_steps_per_cycle,
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
@@ -333,7 +348,9 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         verbose=0,
     )
     if cfg.algo == "ddpg":
-        base: EfoldBlockEnv = venv.venv.envs[0].unwrapped  # type: ignore[attr-defined]
+        base = make_env(reward=cfg.reward, max_steps=cfg.episode_steps)  # the reward's range (the env may be remote)
+        q_clip = q_clip_for(cfg, base)
+        base.close()
         n_act = venv.action_space.shape[0]
         return cls(
             **common,
@@ -341,7 +358,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
             action_noise=NormalActionNoise(np.zeros(n_act), cfg.action_noise * np.ones(n_act)),
             random_eps=cfg.random_eps,
             action_l2=cfg.action_l2,
-            q_clip=q_clip_for(cfg, base),
+            q_clip=q_clip,
         )
     return cls(**common, tau=0.005)
 
@@ -643,6 +660,82 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
     best = max(rows, key=lambda r: float(r["success_01"]), default={})
     return RunResult(run_dir, int(state["epoch"]), int(state["env_steps"]), float(state["wall_clock_s"]),
                      rows[-1] if rows else {}, dict(best))
+
+
+# ---------------------------------------------------------------------------- sweeps
+def _sweep_job(cfg_json: dict[str, Any], out: str, max_minutes: float | None) -> dict[str, Any]:
+    """One job of a sweep (runs in a worker process or a Ray task): train, return the summary."""
+    cfg = TrainConfig.from_json(cfg_json)
+    run_dir = Path(out) / f"{cfg.algo}-{cfg.reward}-seed{cfg.seed}"
+    r = train(cfg, run_dir, progress=False, max_minutes=max_minutes)
+    return {"reward": cfg.reward, "algo": cfg.algo, "seed": cfg.seed, "run_dir": str(run_dir), "epochs": r.epochs,
+            "env_steps": r.env_steps, "wall_clock_s": r.wall_clock_s, "last": r.last, "best": r.best}
+
+
+def sweep(
+    configs: list[TrainConfig],
+    out: str | Path,
+    workers: int = 1,
+    engine: str = "local",
+    max_minutes: float | None = None,
+    ray_address: str | None = None,
+    progress: Any = None,
+) -> list[dict[str, Any]]:
+    """Train several runs (seeds x rewards x recipes) side by side; each resumes from its own checkpoint.
+
+    ``engine="local"``: a process pool of ``workers`` fresh (``spawn``) processes on this machine.
+    ``engine="ray"``: one Ray task per run (``pip install ray``); ``ray_address=None`` starts a local one-node Ray
+    with ``workers`` CPUs, ``"auto"`` or ``"ray://head:10001"`` joins a cluster, where each task asks for
+    ``1 + n_envs - 1`` CPUs. Runs on a cluster write to ``out`` on the node that runs them: point ``out`` at a
+    shared file system. Returns one summary per run, in the order of ``configs``.
+    """
+    for c in configs:
+        c.validate()
+    jobs = [(c.to_json(), str(out), max_minutes) for c in configs]
+    if engine == "local":
+        if workers <= 1 or len(jobs) == 1:
+            results = []
+            for j in jobs:
+                results.append(_sweep_job(*j))
+                if progress:
+                    progress(results[-1])
+            return results
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        with ProcessPoolExecutor(max_workers=int(workers), mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_sweep_job, *j) for j in jobs]
+            results = []
+            for f in futures:
+                results.append(f.result())
+                if progress:
+                    progress(results[-1])
+            return results
+    if engine == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("engine 'ray' needs Ray: pip install 'ray>=2.9'") from None
+        started = False
+        if not ray.is_initialized():
+            if ray_address:
+                ray.init(address=ray_address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=int(workers), include_dashboard=False, log_to_driver=False)
+            started = True
+        try:
+            remote = ray.remote(_sweep_job)
+            refs = [remote.options(num_cpus=TrainConfig.from_json(j[0]).n_envs).remote(*j) for j in jobs]
+            results = []
+            for ref in refs:
+                results.append(ray.get(ref))
+                if progress:
+                    progress(results[-1])
+            return results
+        finally:
+            if started:
+                ray.shutdown()
+    raise ValueError(f"unknown engine {engine!r}; use 'local' or 'ray'")
 
 
 def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:

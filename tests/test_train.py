@@ -247,3 +247,49 @@ def test_training_table_reads_the_curves(tmp_path):
     table = training_table(tmp_path).splitlines()
     assert len(table) == 3 and set(PROGRESS_FIELDS) >= {"epoch", "env_steps"}
     assert table[2] == "| ddpg_dense_seed7 | 2 | 20,000 | 2.00 | 3 | 0.10 (0.20) | 0.05 | 1 | 0.40 (0.40) |"
+
+
+# ---------------------------------------------------------------------------- scaling out
+def test_subproc_vec_env_collects_the_cycle_in_parallel_processes():
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    cfg, venv, model = _model(n_envs=2, learning_starts=50)
+    try:
+        assert isinstance(venv.venv, SubprocVecEnv) and venv.num_envs == 2
+        model.learn(total_timesteps=2 * cfg.episode_steps * 2, progress_bar=False)
+        assert model.num_timesteps == 200  # two cycles of one episode per process
+        assert model._n_updates == 2 * cfg.gradient_steps_per_cycle  # 40 per cycle, as with one process
+    finally:
+        venv.close()
+    with pytest.raises(ValueError, match="multiple of n_envs"):
+        TrainConfig(n_envs=3).validate()
+
+
+def test_local_sweep_trains_every_reward_and_seed_in_a_process_pool(tmp_path):
+    from efold_lib.train import sweep
+
+    cfgs = [TrainConfig(**{**TINY, "epochs": 1, "reward": r, "seed": s}) for r in ("sparse", "dense") for s in (0, 1)]
+    results = sweep(cfgs, tmp_path, workers=2)
+    assert [(r["reward"], r["seed"]) for r in results] == [("sparse", 0), ("sparse", 1), ("dense", 0), ("dense", 1)]
+    for r in results:
+        assert r["epochs"] == 1 and (tmp_path / f"ddpg-{r['reward']}-seed{r['seed']}" / "checkpoint.pt").exists()
+    # the seeds really differ
+    a = (tmp_path / "ddpg-sparse-seed0" / "progress.csv").read_text().splitlines()[1]
+    b = (tmp_path / "ddpg-sparse-seed1" / "progress.csv").read_text().splitlines()[1]
+    assert a.split(",")[-3:-1] != b.split(",")[-3:-1]  # losses
+
+
+def test_ray_sweep_on_one_local_node(tmp_path):
+    pytest.importorskip("ray")
+    from efold_lib.train import sweep
+
+    cfgs = [TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse", "seed": s}) for s in (0, 1)]
+    results = sweep(cfgs, tmp_path, workers=2, engine="ray")
+    assert [r["seed"] for r in results] == [0, 1] and all(r["epochs"] == 1 for r in results)
+
+
+def test_unknown_engine_is_refused(tmp_path):
+    from efold_lib.train import sweep
+
+    with pytest.raises(ValueError, match="unknown engine"):
+        sweep([TrainConfig(**{**TINY, "epochs": 1})], tmp_path, engine="spark")
