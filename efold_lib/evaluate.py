@@ -316,19 +316,29 @@ DEFAULT_TRIALS: dict[str, int] = {
 TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best")
 """Policies of the shipped tables (``best`` when it exists)."""
 
-PAPER_TABLE_II: dict[str, dict[tuple[float, float], dict[str, float]]] = {"dense": {}, "sparse": {}}
-"""The paper's Table II, per policy and (alpha, omega): ``{"mse", "latency_steps"}``.
+PAPER_TABLE_II: dict[str, dict[tuple[float, float], dict[str, float]]] = {
+    "dense": {
+        (0.5, 0.1): {"mse": 0.01, "latency_steps": -1.93},
+        (0.5, 0.05): {"mse": 0.01, "latency_steps": -1.84},
+        (1.0, 0.1): {"mse": 0.32, "latency_steps": -2.89},
+        (1.0, 0.05): {"mse": 0.03, "latency_steps": -2.43},
+    },
+    "sparse": {},
+}
+"""The paper's Table II, per policy and (alpha, omega): ``{"mse", "latency_steps"}``, typed by hand.
 
-Empty on purpose: the values could not be checked against the paper in this
-repository, so the tables print "see paper". Transcribe them here from the paper only.
+Only the dense policy's MSE and latency are entered, as issue 4 quotes them from the paper; the paper's sparse
+row and its saturation and energy columns were not available here, so those cells print "see paper".
 """
 PAPER_TABLE_III: dict[str, dict[str, float]] = {"dense": {}, "sparse": {}}
-"""The paper's Table III per policy: ``{"tp_steps", "tst_steps", "overshoot_pct", "ess_pct"}`` (empty, see above)."""
+"""The paper's Table III per policy: ``{"tp_steps", "tst_steps", "overshoot_pct", "ess_pct"}`` (not available here:
+the tables print "see paper")."""
 
-ISSUE_QUOTED_PAPER_DENSE = (
-    "Issue 4 quotes the paper's dense policy as MSE 0.01, 0.01, 0.32, 0.03 and L -1.93, -1.84, -2.89, "
-    "-2.43 steps for (alpha, omega) = (0.5, 0.1), (0.5, 0.05), (1, 0.1), (1, 0.05); not checked against "
-    "the paper here, so not in the tables."
+PAPER_SOURCE_NOTE = (
+    "Paper rows are typed by hand: the dense policy's MSE and L for (alpha, omega) = (0.5, 0.1), (0.5, 0.05), "
+    "(1, 0.1), (1, 0.05) as issue 4 quotes them from the paper (MSE 0.01, 0.01, 0.32, 0.03; L -1.93, -1.84, "
+    "-2.89, -2.43 steps); they were not re-checked against the PDF here. \"see paper\" marks numbers that were "
+    "not available."
 )
 
 PolicySpec = Any  # a name, a path, or a policy object with act(obs)
@@ -1017,7 +1027,8 @@ def table_rows(results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     for a, w in SINUSOID_CONDITIONS:
         for src in ("dense", "sparse"):
             paper = PAPER_TABLE_II.get(src, {}).get((a, w), {})
-            t2.append({"alpha": a, "omega": w, "source": f"paper ({src})", "mse": paper.get("mse"),
+            label = f"paper ({src}, as quoted in issue 4)" if paper else f"paper ({src})"
+            t2.append({"alpha": a, "omega": w, "source": label, "mse": paper.get("mse"),
                        "latency_steps": paper.get("latency_steps"), "paper": True})
         for name, res in results.items():
             sin = res.get("protocols", {}).get("sinusoid")
@@ -1090,8 +1101,7 @@ def format_tables(results: Mapping[str, Mapping[str, Any]]) -> str:
             cells += ([str(v["trials"]), f"{v['success_rate_0.1']:.2f}", f"{v['success_rate_0.05']:.2f}",
                        str(v["drops"])] if v else ["n/a"] * 4)
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Paper rows: \"see paper\" marks numbers not transcribed here (they could not be checked "
-              "against the paper). " + ISSUE_QUOTED_PAPER_DENSE, ""]
+    lines += ["", PAPER_SOURCE_NOTE, ""]
     info = []
     for name, res in results.items():
         m = res.get("machine", {})

@@ -140,7 +140,11 @@ def test_tables_put_the_paper_columns_in_without_inventing_numbers(tmp_path: Pat
     assert text.count("| mine |") == 6 and text.count("| 0.5 | 0.1 | mine |") == 1  # 4 conditions, step, success
     rows = json.loads((tmp_path / "tables.json").read_text())
     assert rows["policies"] == ["mine"]
-    assert all(r["mse"] is None for r in rows["table2"] if r["paper"])
+    paper = [r for r in rows["table2"] if r["paper"]]
+    # only the dense MSE and latency the issue quotes from the paper are typed in; the rest stays "see paper"
+    assert [r["mse"] for r in paper if r["source"].startswith("paper (dense")] == [0.01, 0.01, 0.32, 0.03]
+    assert all(r["mse"] is None for r in paper if r["source"].startswith("paper (sparse"))
+    assert "as quoted in issue 4" in text
 
 
 # --------------------------------------------------------------------------- CLI
