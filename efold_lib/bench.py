@@ -14,6 +14,8 @@ measurement                what is timed
                            environment's speed work (vectorised observation, cheaper checks)
 ``reward``                 ``compute_reward`` on a HER batch of 256 goals, vectorised vs one call per sample
 ``policy``                 the shipped MLP, batch 1: NumPy path vs torch path (us per call)
+``rollout_action``         a training rollout's action selection: SB3's torch ``predict`` vs EfoldDDPG's NumPy
+                           actor (the *before* and *after* of that speed work)
 ``train_<recipe>``         SB3 training of each recipe after warm-up: env steps/s, gradient steps/s and the
                            ratio to the bare environment
 ``teleop_<sensor>``        the teleoperation loop's compute per step (p50/p99, ms) with each sensor, without
@@ -231,6 +233,26 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
             "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, model.num_timesteps - n0)}
 
 
+def m_rollout_action(seconds: float) -> dict[str, Any]:
+    """The training rollout's action selection, one env: SB3's torch ``predict`` vs the NumPy actor of EfoldDDPG."""
+    import torch
+    from stable_baselines3 import DDPG
+
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(reward="dense", seed=0, learning_starts=100, buffer_size=5_000)
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    obs = venv.reset()
+    torch_rate, _ = _rate(lambda: DDPG.predict(model, obs), seconds / 2)
+    numpy_rate, _ = _rate(lambda: model.predict(obs), seconds / 2)
+    diff = float(np.max(np.abs(model.predict(obs)[0] - DDPG.predict(model, obs)[0])))
+    venv.close()
+    return {"torch_us": 1e6 / torch_rate, "numpy_us": 1e6 / numpy_rate, "speedup": numpy_rate / torch_rate,
+            "max_abs_diff": diff}
+
+
 def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
     from efold_lib.env import make_env
     from efold_lib.policies import load_policy
@@ -280,6 +302,7 @@ MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
     "upstream_env_step": m_upstream_env_step,
     "reward": m_reward,
     "policy": m_policy,
+    "rollout_action": m_rollout_action,
     **{f"train_{r}": (lambda s, r=r: _m_train(r, s)) for r in TRAIN_RECIPES},
     **{f"teleop_{k}": (lambda s, k=k: _m_teleop(k, False, s)) for k in ("script", "imu", "camera")},
     **{f"teleop_{k}_render": (lambda s, k=k: _m_teleop(k, True, s)) for k in ("script", "camera")},
@@ -287,7 +310,7 @@ MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
 """Every measurement, by name: a function of its time budget (s) returning a dict."""
 
 BUDGET_S: dict[str, float] = {"physics": 3, "physics_nstep": 3, "env_step": 3, "upstream_env_step": 3, "reward": 2,
-                              "policy": 4, "train_ddpg": 20, "train_ddpg_1to1": 20, "train_tqc": 20, "train_sac": 20,
+                              "policy": 4, "rollout_action": 3, "train_ddpg": 20, "train_ddpg_1to1": 20, "train_tqc": 20, "train_sac": 20,
                               "teleop_script": 5, "teleop_imu": 5, "teleop_camera": 5, "teleop_script_render": 5,
                               "teleop_camera_render": 5}
 """Seconds of timing per measurement in a full run (``--quick``: a fifth)."""
@@ -408,6 +431,11 @@ def bench_markdown(res: dict[str, Any]) -> str:
             lines.append(f"| policy {name}, batch 1 | NumPy {p['numpy_us']:.0f} us, torch {p['torch_us']:.0f} us "
                          f"(NumPy {p.get('numpy_speedup', math.nan):.1f}x), `act` {p['act_us']:.0f} us | "
                          f"{r['policy'].get('peak_rss_mb', math.nan):.0f} |")
+    ra = r.get("rollout_action", {})
+    if "numpy_us" in ra:
+        row("rollout_action", f"training rollout action (DDPG, 1 env): SB3 torch predict {ra['torch_us']:.0f} us, "
+                              f"NumPy actor {ra['numpy_us']:.0f} us ({ra['speedup']:.1f}x; max diff "
+                              f"{ra['max_abs_diff']:.1e})")
     for rec in TRAIN_RECIPES:
         n = f"train_{rec}"
         row(n, f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "

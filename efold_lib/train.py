@@ -231,7 +231,10 @@ class EfoldDDPG(DDPG):
     * ``action_l2``: weight of ``mean(a^2)`` in the actor loss;
     * ``q_clip``: ``(low, high)`` clip of the critic's TD target (the return range);
     * target networks soft-updated **once per** :meth:`train` **call** (one cycle),
-      with ``tau = 1 - polyak``, instead of after every gradient step.
+      with ``tau = 1 - polyak``, instead of after every gradient step;
+    * :meth:`predict` (the rollout's action selection) runs the actor in NumPy on a float32 copy of its weights,
+      refreshed after every :meth:`train` call: the same actions (to float32 rounding) without SB3's per-call
+      torch overhead, which cost about as much as the physics step (see ``python -m efold_lib bench``).
     """
 
     def __init__(self, *args: Any, random_eps: float = 0.3, action_l2: float = 1.0,
@@ -242,6 +245,46 @@ class EfoldDDPG(DDPG):
         super().__init__(*args, **kwargs)
         self._eps_rng = np.random.default_rng(self.seed)
         self.last_losses: dict[str, float] = {}
+        self._np_actor: list[tuple[str, Any, Any]] | None = None
+        self._np_actor_version = -1
+
+    def _numpy_actor(self) -> list[tuple[str, Any, Any]] | None:
+        """The actor's layers as NumPy arrays (``None`` if its layout is not Linear/ReLU/Tanh); cached per update."""
+        if self._np_actor is not None and self._np_actor_version == self._n_updates:
+            return self._np_actor
+        layers: list[tuple[str, Any, Any]] = []
+        for m in self.actor.mu:
+            if isinstance(m, th.nn.Linear):
+                layers.append(("linear", m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
+                               m.bias.detach().cpu().numpy().astype(np.float32).copy()))
+            elif isinstance(m, th.nn.ReLU):
+                layers.append(("relu", None, None))
+            elif isinstance(m, th.nn.Tanh):
+                layers.append(("tanh", None, None))
+            else:
+                return None
+        if not isinstance(self.actor.features_extractor, ObsGoalExtractor):
+            return None
+        self._np_actor, self._np_actor_version = layers, self._n_updates
+        return layers
+
+    def invalidate_numpy_actor(self) -> None:
+        """Forget the NumPy copy of the actor (call after loading weights by hand)."""
+        self._np_actor = None
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False):
+        layers = self._numpy_actor() if isinstance(observation, dict) else None
+        if layers is None or np.ndim(observation.get("observation")) != 2:
+            return super().predict(observation, state, episode_start, deterministic)
+        x = np.concatenate([observation["observation"], observation["desired_goal"]], axis=-1).astype(np.float32)
+        for kind, w, b in layers:
+            if kind == "linear":
+                x = x @ w + b
+            elif kind == "relu":
+                np.maximum(x, 0.0, out=x)
+            else:
+                np.tanh(x, out=x)
+        return self.policy.unscale_action(x), state
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
@@ -255,6 +298,7 @@ class EfoldDDPG(DDPG):
         return action, buffer_action
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self._np_actor = None  # the weights change: refresh the NumPy copy at the next predict
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         actor_losses, critic_losses = [], []
@@ -521,6 +565,8 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
 
 def restore(model: Any, venv: VecNormalize, payload: dict[str, Any]) -> dict[str, Any]:
     model.policy.load_state_dict(payload["policy"])
+    if hasattr(model, "invalidate_numpy_actor"):
+        model.invalidate_numpy_actor()
     for name, opt in _optimizers(model).items():
         if name in payload["optimizers"]:
             opt.load_state_dict(payload["optimizers"][name])

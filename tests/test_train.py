@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3 import DDPG
 
 from efold_lib.train import (
     CHECKPOINT,
@@ -293,3 +294,19 @@ def test_unknown_engine_is_refused(tmp_path):
 
     with pytest.raises(ValueError, match="unknown engine"):
         sweep([TrainConfig(**{**TINY, "epochs": 1})], tmp_path, engine="spark")
+
+
+def test_numpy_rollout_actor_gives_the_torch_actions():
+    cfg, venv, model = _model(learning_starts=50)
+    try:
+        model.learn(total_timesteps=150, progress_bar=False)  # some updates: non-trivial weights
+        obs = venv.reset()
+        fast, _ = model.predict(obs)
+        slow, _ = DDPG.predict(model, obs)  # SB3's torch path
+        np.testing.assert_allclose(fast, slow, atol=1e-5)
+        before = model._numpy_actor()
+        model.train(gradient_steps=1, batch_size=16)
+        assert model._numpy_actor() is not before  # refreshed after an update
+        np.testing.assert_allclose(model.predict(obs)[0], DDPG.predict(model, obs)[0], atol=1e-5)
+    finally:
+        venv.close()
