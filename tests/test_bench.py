@@ -50,8 +50,8 @@ def test_unknown_measurement_is_refused():
 
 def test_soak_60_seconds_real_time_memory_bounded():
     res = bench.soak(60.0, source="camera", realtime=True, sample_s=5.0, max_records=500)
-    assert res["steps"] == 1500 and not res["dropped"] and len(res["samples"]) == 12
-    assert res["window_steps"] <= 1000  # the record window is bounded
+    assert res["steps"] == 1500 and res["drops"] == 0 and len(res["samples"]) == 12
+    assert res["rss_growth_after_window_mb"] is not None  # the 500-record window filled up after 20 s
     # stated bound: less than 20 MB of growth after the first sample (a leak of one camera frame per step,
     # 240 x 240 x 3 bytes, would be 2.4 GB)
     assert res["rss_growth_mb"] < 20.0, res["samples"]
@@ -69,3 +69,18 @@ def test_cli_bench_only_and_soak_fast(tmp_path):
     assert r.returncode == 0, r.stderr
     line = json.loads(r.stdout.strip().splitlines()[-1])
     assert line["steps"] == 50 and line["dropped"] is False
+
+
+class _Dropper:
+    def act(self, obs):
+        import numpy as np
+
+        return -np.ones(20)
+
+
+def test_soak_counts_a_drop_resets_and_goes_on():
+    res = bench.soak(12.0, source="script", policy=_Dropper(), realtime=False, sample_s=1.0, max_records=None)
+    assert res["drops"] >= 2 and res["dropped"]  # the dropper tips the block off in about 3 s, every time
+    assert res["steps"] < 300 + 1 and len(res["samples"]) == 12
+    stop = bench.soak(12.0, source="script", policy=_Dropper(), realtime=False, sample_s=1.0, reset_on_drop=False)
+    assert stop["drops"] == 0 and stop["dropped"] and stop["steps"] < 150 and "drop" in stop["stopped_reason"]
