@@ -824,7 +824,24 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
     os.replace(tmp, dest)
     TRAINING_DIR.mkdir(parents=True, exist_ok=True)
     cfg = json.loads((run_dir / "config.json").read_text())
-    shutil.copy(run_dir / PROGRESS, TRAINING_DIR / f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}.csv")
+    shutil.copy(run_dir / PROGRESS, TRAINING_DIR / f"{curve_name(cfg)}.csv")
+    return dest
+
+
+def curve_name(cfg: dict[str, Any]) -> str:
+    """The name of a run's curve in ``data/training/``: ``<algo>_<reward>_seed<S>``, plus ``_upstream_goals`` when it
+    trained on upstream's held goals instead of the human-like ones."""
+    tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
+    return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
+
+
+def ship_curve(run_dir: str | Path) -> Path:
+    """Copy only a run's training curve to ``data/training/`` (a run whose policy is not shipped)."""
+    run_dir = Path(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    TRAINING_DIR.mkdir(parents=True, exist_ok=True)
+    dest = TRAINING_DIR / f"{curve_name(cfg)}.csv"
+    shutil.copy(run_dir / PROGRESS, dest)
     return dest
 
 
