@@ -25,7 +25,6 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,6 +33,7 @@ from efold_lib.goals import DT
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.pong.game import Joystick, PongConfig, PongGame
 from efold_lib.pong.player import StandInPlayer
+from efold_lib.teleop.sources import finite_number
 
 __all__ = ["CONTROL_MODES", "PAPER_PONG", "PONG_SENSORS", "PONG_TABLE_DEFAULT", "play_game", "play_games",
            "pong_markdown", "pong_table"]
@@ -63,16 +63,6 @@ def _make_source(sensor: str, player: StandInPlayer, seed: int) -> Any:
     if sensor == "none":
         return OperatorSource(player.operator, name="none")
     raise ValueError(f"unknown sensor {sensor!r}; use one of {', '.join(PONG_SENSORS)}")
-
-
-def _finite(x: Any) -> float | None:
-    if x is None or isinstance(x, (bool, str, bytes)):
-        return None
-    try:
-        v = float(x)
-    except (TypeError, ValueError, OverflowError):
-        return None
-    return v if math.isfinite(v) else None
 
 
 def play_game(
@@ -162,10 +152,10 @@ def play_game(
                         on_step(game, rec)
                     break
                 paddle_angle = rec.angle
-                command = _finite(rec.raw) if rec.fresh else None
+                command = finite_number(rec.raw) if rec.fresh else None
             else:
                 cmd = source.read(t)
-                command = _finite(cmd.value) if cmd.fresh else None
+                command = finite_number(cmd.value) if cmd.fresh else None
                 if command is not None:
                     paddle_angle = command
             y = js.paddle(paddle_angle)

@@ -13,13 +13,9 @@ CLI_SOURCES = ("script", "imu", "camera", "csv", "webcam", "imu-stream")
 
 
 def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+    from efold_lib.cli import positive_float
+
+    return positive_float(text)
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
