@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from efold_lib.goals import DT
+
 __all__ = ["MEASUREMENTS", "add_cli_commands", "bench_markdown", "rss_mb", "run_bench", "run_measurement", "soak"]
 
 SUBSTEPS = 20
@@ -273,7 +275,7 @@ def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
                 render_error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
 
     loop = TeleopLoop(pol, src, env=env, seed=0, view=view)
-    n = max(25, int(round(seconds / 0.04 * (0.5 if render else 1.0))))
+    n = max(25, int(round(seconds / DT * (0.5 if render else 1.0))))
     for _ in range(10):  # warm-up (renderer creation, first detections)
         loop.step()
     for _ in range(n):
@@ -481,20 +483,20 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-a
     pol = load_policy(policy) if isinstance(policy, str) else policy
     policy = policy if isinstance(policy, str) else type(policy).__name__
     loop = TeleopLoop(pol, src, env=env, seed=seed, max_records=max_records)
-    per = max(1, int(round(sample_s / 0.04)))
-    n_samples = max(1, int(round(seconds / (per * 0.04))))
+    per = max(1, int(round(sample_s / DT)))
+    n_samples = max(1, int(round(seconds / (per * DT))))
     samples: list[dict[str, float]] = []
     compute = array("d")
     drops = late = done = 0
     t_start = time.perf_counter()
     for i in range(n_samples):
         k0 = loop.k
-        loop.run(per * 0.04, realtime=realtime)
+        loop.run(per * DT, realtime=realtime)
         n = loop.k - k0
         c = np.array([r.compute_ms for r in loop.records[len(loop.records) - n:]]) if n else np.zeros(0)
         compute.extend(c)
         done += n
-        samples.append({"t": done * 0.04, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
+        samples.append({"t": done * DT, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
                         "p50": _pct(c, 50), "p99": _pct(c, 99), "overruns": int(np.count_nonzero(c > 40.0))})
         if not loop.running and loop.stopped_reason:
             if not (reset_on_drop and "drop" in loop.stopped_reason):
@@ -514,15 +516,15 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-a
     rss = np.array([s["rss_mb"] for s in samples])
     p50 = np.array([s["p50"] for s in samples])
     tenth = max(1, len(samples) // 10)
-    full = next((j for j, s in enumerate(samples) if max_records and s["t"] / 0.04 >= max_records + 500), None)
+    full = next((j for j, s in enumerate(samples) if max_records and s["t"] / DT >= max_records + 500), None)
     out = {
         "source": source, "policy": policy, "realtime": bool(realtime), "seconds_requested": float(seconds),
-        "steps": int(done), "seconds": done * 0.04, "loop_ms_p50": _pct(allc, 50), "loop_ms_p99": _pct(allc, 99),
+        "steps": int(done), "seconds": done * DT, "loop_ms_p50": _pct(allc, 50), "loop_ms_p99": _pct(allc, 99),
         "loop_ms_max": float(allc.max()) if allc.size else math.nan,
         "overruns": int(np.count_nonzero(allc > 40.0)), "late_steps": int(late), "drops": int(drops),
         "dropped": bool(drops or m.get("dropped")), "stopped_reason": m.get("stopped_reason"),
         "hold_events": m.get("hold_events"), "mse_last_window": m.get("mse"),
-        "samples": samples, "sample_s": per * 0.04, "max_records": max_records,
+        "samples": samples, "sample_s": per * DT, "max_records": max_records,
         "rss_mb_start": float(rss[0]), "rss_mb_end": float(rss[-1]), "rss_mb_max": float(rss.max()),
         "rss_growth_mb": float(rss[-1] - rss[0]),
         "rss_growth_after_window_mb": float(rss[-1] - rss[full]) if full is not None else None,

@@ -91,6 +91,10 @@ class PongConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def max_game_seconds(self) -> float:
+        """A guard on a game's length (s): 4 x the time ``balls`` full rallies (there and back) plus serves need."""
+        return 4.0 * self.balls * (2.0 / self.ball_speed + self.serve_delay_s)
+
 
 @dataclass
 class Joystick:

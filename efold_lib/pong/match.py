@@ -111,7 +111,7 @@ def play_game(
     pl = player or StandInPlayer(js, seed=seed)
     pl.reset()
     source = _make_source(sensor, pl, seed)
-    limit = max_seconds if max_seconds is not None else 4.0 * cfg.balls * (2.0 / cfg.ball_speed + cfg.serve_delay_s)
+    limit = max_seconds if max_seconds is not None else cfg.max_game_seconds()
     n_max = int(math.ceil(limit / DT))
 
     trace: dict[str, list[float]] = {k: [] for k in ("t", "operator", "command", "block", "paddle", "aim", "ball_y")}

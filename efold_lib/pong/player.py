@@ -70,7 +70,7 @@ class StandInPlayer:
         if y is None:
             return 0.5
         b = game.ball
-        t_left = (b.x / abs(b.vx)) if (b.vx < 0 and not game._serving) else 0.0
+        t_left = (b.x / abs(b.vx)) if (game.in_play and b.vx < 0) else 0.0
         err = self.error_fh_per_s * t_left * float(self.rng.standard_normal()) if self.error_fh_per_s else 0.0
         half = 0.5 * game.config.paddle_size
         return min(max(y + err, half), 1.0 - half)

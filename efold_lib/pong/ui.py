@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
+from efold_lib.goals import DT
 from efold_lib.pong.game import Joystick, PongConfig, PongGame
 from efold_lib.pong.match import CONTROL_MODES
 from efold_lib.pong.player import StandInPlayer
@@ -105,7 +106,7 @@ class PongApp:
 
     async def play(self, stand_in: bool = True, max_seconds: float | None = None) -> dict[str, Any]:
         """Play the game to its end (or ``max_seconds`` of control time); returns :meth:`result`."""
-        limit = max_seconds if max_seconds is not None else 4.0 * self.config.balls * (2.0 / self.config.ball_speed + 1)
+        limit = max_seconds if max_seconds is not None else self.config.max_game_seconds()
         task = self.start(limit, stand_in=stand_in)
         await task
         self.stop()
@@ -133,7 +134,7 @@ class PongApp:
             self.game.drop()
         else:
             if self.player is not None:
-                self.player.update(self.game, rec.t + 0.04)
+                self.player.update(self.game, rec.t + DT)  # the time of the next step
             if self.control.value == "telemanipulated":
                 self._paddle_angle = rec.angle
             elif rec.fresh and finite_number(rec.raw) is not None:  # direct: the operator's reading
