@@ -167,6 +167,34 @@ def test_stand_in_player_reacts_like_a_human():
     assert np.max(np.abs(np.diff(angles))) < 2.5 * DT + 0.01  # bounded speed (2.5 rad/s), plus tremor
 
 
+def test_player_corrects_by_eye_only_when_asked():
+    js = Joystick()
+    for seed in range(50):  # a serve that needs the paddle well away from the middle
+        g = PongGame(PongConfig(serve_delay_s=0.0), seed=seed)
+        g.step(0.5)
+        if g.approaching() and abs(g.intercept() - 0.5) > 0.2:
+            break
+    assert abs(g.intercept() - 0.5) > 0.2
+    targets = {}
+    for gain in (0.0, 0.5):
+        p = StandInPlayer(js, seed=0, error_fh_per_s=0.0, feedback_gain=gain)
+        aim_angle = None
+        for k in range(12):  # the ball frozen; the paddle rests short of the aim (a robot's steady-state error)
+            g.player_y = 0.5 + 0.5 * (p.aim_y - 0.5)
+            p.update(g, 0.2 * k)
+            aim_angle = js.angle_for(p.aim_y)
+        targets[gain] = (p.operator.target, aim_angle, p.correction, p.corrections)
+    t0, a0, c0, n0 = targets[0.0]
+    assert t0 == pytest.approx(a0) and c0 == 0.0 and n0 == 0  # open loop: exactly the aimed angle
+    t1, a1, c1, n1 = targets[0.5]
+    assert n1 > 0 and c1 * (a1 - js.center) > 0  # turns further, in the direction of the aim
+    assert abs(c1) <= 0.6 + 1e-12 and t1 == pytest.approx(a1 + c1)  # bounded
+    with pytest.raises(ValueError):
+        StandInPlayer(js, feedback_gain=math.nan)
+    with pytest.raises(ValueError):
+        StandInPlayer(js, feedback_gain=1.5)
+
+
 @pytest.mark.parametrize("sensor", ["imu", "camera"])
 def test_direct_play_is_finite_and_seed_reproducible(sensor):
     cfg = PongConfig(balls=3)

@@ -22,12 +22,30 @@ def _fraction(text: str) -> float:
     return v
 
 
+def _gain(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v <= 1.0:  # also refuses NaN
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return v
+
+
+def _feedback(args: argparse.Namespace) -> float:
+    from efold_lib.pong.player import DEFAULT_FEEDBACK_GAIN
+
+    return DEFAULT_FEEDBACK_GAIN if args.feedback_gain is None else args.feedback_gain
+
+
 def _game_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball-speed", type=_positive_float, default=None, help="field heights per second (default 0.4)")
     p.add_argument("--paddle-size", type=_fraction, default=None, help="paddle length in field heights (default 0.2)")
     p.add_argument("--range", dest="range_rad", type=_positive_float, default=None,
                    help="joystick: block angle (rad) that puts the paddle at a wall (default 1.0)")
     p.add_argument("--deadband", type=float, default=None, help="joystick dead-band (rad, default 0.02)")
+    p.add_argument("--feedback-gain", type=_gain, default=None,
+                   help="stand-in player's correction by eye per look, in [0, 1] (default 0: open loop, as the published table)")
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
@@ -93,10 +111,10 @@ def _cmd_pong(args: argparse.Namespace) -> int:
     if args.control == "telemanipulated":
         _load(args.policy)
     res = play_games(args.control, args.sensor, args.policy, args.games, args.seed, cfg, js,
-                     progress=lambda s: print(s, file=sys.stderr))
+                     progress=lambda s: print(s, file=sys.stderr), feedback_gain=_feedback(args))
     res = {"control": args.control, "sensor": args.sensor,
            "policy": args.policy if args.control == "telemanipulated" else None, "seed": args.seed,
-           "game": cfg.to_dict(), **res}
+           "game": cfg.to_dict(), "feedback_gain": _feedback(args), **res}
     if args.json is not None:
         write_json(args.json, res)
     print(json.dumps(res["totals"]))
@@ -108,6 +126,6 @@ def _cmd_table(args: argparse.Namespace) -> int:
 
     cfg, js = _config(args)
     res = pong_table(args.games, args.sensors, args.policies, args.seed, args.out or PONG_TABLE_DEFAULT, cfg, js,
-                     progress=lambda s: print(s, file=sys.stderr))
+                     progress=lambda s: print(s, file=sys.stderr), feedback_gain=_feedback(args))
     print(pong_markdown(res))
     return 0

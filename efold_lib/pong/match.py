@@ -32,7 +32,7 @@ import numpy as np
 from efold_lib.goals import DT
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.pong.game import Joystick, PongConfig, PongGame
-from efold_lib.pong.player import StandInPlayer
+from efold_lib.pong.player import DEFAULT_FEEDBACK_GAIN, StandInPlayer
 from efold_lib.teleop.sources import finite_number
 
 __all__ = ["CONTROL_MODES", "PAPER_PONG", "PONG_SENSORS", "PONG_TABLE_DEFAULT", "play_game", "play_games",
@@ -77,6 +77,7 @@ def play_game(
     max_seconds: float | None = None,
     keep_trace: bool = False,
     on_step: Callable[[PongGame, Any], None] | None = None,
+    feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
 ) -> dict[str, Any]:
     """Play one game headless with the stand-in player; returns its score and measurements.
 
@@ -93,6 +94,7 @@ def play_game(
         keep_trace: also return per-step arrays (``t``, ``operator``, ``command``, ``block``, ``paddle``,
             ``aim``, ``ball_y``).
         on_step: called after every step with ``(game, record)`` (record: the teleop step record or ``None``).
+        feedback_gain: the default player's correction by eye (0 = open loop; see :class:`StandInPlayer`).
 
     Returns:
         ``{control, sensor, policy, seed, hits, failures, drops, dropped, opponent_misses, steps, seconds,
@@ -108,7 +110,7 @@ def play_game(
     if abs(js.paddle_size - cfg.paddle_size) > 1e-12:
         raise ValueError(f"joystick paddle_size {js.paddle_size} differs from the game's {cfg.paddle_size}")
     game = PongGame(cfg, seed=seed)
-    pl = player or StandInPlayer(js, seed=seed)
+    pl = player or StandInPlayer(js, seed=seed, feedback_gain=feedback_gain)
     pl.reset()
     source = _make_source(sensor, pl, seed)
     limit = max_seconds if max_seconds is not None else cfg.max_game_seconds()
@@ -200,6 +202,7 @@ def play_games(
     config: PongConfig | None = None,
     joystick: Joystick | None = None,
     progress: Callable[[str], None] | None = None,
+    feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
 ) -> dict[str, Any]:
     """``games`` games (seeds ``seed .. seed + games - 1``); returns ``{"games": [...], "totals": {...}}`` with totals
     ``{games, hits, failures, drops, drop_rate, hit_rate}`` (``hit_rate`` = hits / (hits + failures))."""
@@ -219,7 +222,8 @@ def play_games(
     rows = []
     try:
         for i in range(games):
-            r = play_game(control, sensor, pol, seed=seed + i, config=config, joystick=joystick, env=env)
+            r = play_game(control, sensor, pol, seed=seed + i, config=config, joystick=joystick, env=env,
+                          feedback_gain=feedback_gain)
             if control == "telemanipulated" and isinstance(policy, str):
                 r["policy"] = policy
             rows.append(r)
@@ -254,6 +258,7 @@ def pong_table(
     joystick: Joystick | None = None,
     progress: Callable[[str], None] | None = None,
     skip_missing: bool = True,
+    feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
 ) -> dict[str, Any]:
     """The paper's Table IV (Pong part) with the stand-in player: ``games`` games of direct play per sensor and of
     telemanipulated play per {sensor} x {policy}, on the same seeds; written as JSON to ``out`` (and a Markdown table
@@ -269,7 +274,7 @@ def pong_table(
     rows: list[dict[str, Any]] = []
     missing: list[str] = []
     for sensor in sensors:
-        r = play_games("direct", sensor, None, games, seed, cfg, js, progress)
+        r = play_games("direct", sensor, None, games, seed, cfg, js, progress, feedback_gain)
         rows.append({"control": "direct", "sensor": sensor, "policy": None, **r})
     for pol in policies:
         try:
@@ -280,7 +285,7 @@ def pong_table(
             missing.append(f"{pol}: {exc}")
             continue
         for sensor in sensors:
-            r = play_games("telemanipulated", sensor, pol, games, seed, cfg, js, progress)
+            r = play_games("telemanipulated", sensor, pol, games, seed, cfg, js, progress, feedback_gain)
             rows.append({"control": "telemanipulated", "sensor": sensor, "policy": pol, **r})
     direct = {r["sensor"]: r["totals"] for r in rows if r["control"] == "direct"}
     for r in rows:
@@ -305,7 +310,7 @@ def pong_table(
                     "gymnasium": gymnasium.__version__},
         "games_per_condition": games, "seed": seed, "game": cfg.to_dict(),
         "joystick": {"range_rad": js.range_rad, "deadband_rad": js.deadband_rad, "center": js.center},
-        "player": StandInPlayer(js, seed=seed).describe(),
+        "player": StandInPlayer(js, seed=seed, feedback_gain=feedback_gain).describe(),
         "rows": [{k: v for k, v in r.items() if k != "games"} | {"per_game": [
             {k: g[k] for k in ("seed", "hits", "failures", "drops", "opponent_misses", "seconds", "paddle_rms_fh")}
             for g in r["games"]]} for r in rows],
@@ -323,6 +328,14 @@ def pong_table(
     return result
 
 
+def _player_line(player: dict[str, Any]) -> str:
+    g = float(player.get("feedback_gain", 0.0))
+    if g > 0:
+        return (f"Stand-in player: corrects by eye (feedback gain {g:g} per {player.get('look_s', 0.2):g} s look, "
+                f"at most {player.get('max_correction_rad', 0.0):g} rad), as a person watching the paddle would.")
+    return "Stand-in player: open loop (aims the block, never corrects for where the paddle actually is)."
+
+
 def pong_markdown(result: dict[str, Any]) -> str:
     """The Pong table as Markdown: ours (stand-in player) next to the paper's (a human)."""
     lines = [f"# Table IV (Pong part): {result['games_per_condition']} games per condition, stand-in player",
@@ -330,6 +343,8 @@ def pong_markdown(result: dict[str, Any]) -> str:
              f"Generated by `python -m efold_lib pong-table` on {result['machine']['processor']} "
              f"({result['machine']['cpus']} CPUs), {result['created']}. Game seeds {result['seed']}.."
              f"{result['seed'] + result['games_per_condition'] - 1}, the same for every row.",
+             "",
+             _player_line(result.get("player", {})),
              "",
              "| control | sensor | policy | hits | failures | drops | hits vs direct | paper hits / failures |",
              "|---|---|---|---:|---:|---:|---:|---|"]
