@@ -591,11 +591,18 @@ def _check_trials(trials: int, name: str = "trials") -> int:
     return n
 
 
+ENGINES: tuple[str, ...] = ("local", "ray")
+"""How trials run in parallel: ``local`` spawned processes on this machine, or ``ray`` tasks (a local one-node Ray
+or a cluster)."""
+
+
 def run_trials(
     policy: PolicySpec,
     kind: str,
     specs: Sequence[dict[str, Any]],
     workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
     desc: str | None = None,
 ) -> list[dict[str, Any]]:
@@ -604,6 +611,8 @@ def run_trials(
     ``workers == 1`` runs here; more spawn that many processes (each loads the policy once:
     by name/path, or by unpickling the object; an unpicklable object raises ``ValueError``).
     Results do not depend on ``workers``. ``progress`` shows a tqdm bar on stderr.
+    ``engine="ray"`` runs them as Ray tasks instead (see :func:`_run_ray`; ``ray_address`` joins a cluster),
+    with the same results.
 
     Workers are *spawned* (not forked: torch and MuJoCo state stay out of the children), so a
     plain script that calls this with ``workers > 1`` must do so under
@@ -613,11 +622,13 @@ def run_trials(
 
     if kind not in PROTOCOLS:
         raise ValueError(f"unknown protocol {kind!r}; expected one of {', '.join(PROTOCOLS)}")
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
     workers = min(_check_workers(workers), max(1, len(specs)))
     results: list[dict[str, Any] | None] = [None] * len(specs)
     bar = tqdm(total=len(specs), desc=desc or kind, unit="trial", disable=not progress, leave=False)
     try:
-        if workers == 1:
+        if engine == "local" and workers == 1:
             pol = _resolve(policy)
             envs = _EnvCache()
             try:
@@ -637,12 +648,59 @@ def run_trials(
                         f"the policy object cannot be sent to worker processes ({exc}); pass its name or path"
                     ) from None
             tasks = [(i, kind, spec) for i, spec in enumerate(specs)]
-            for i, res in _run_pool(payload, tasks, workers):
+            done = _run_pool(payload, tasks, workers) if engine == "local" else _run_ray(payload, tasks, workers,
+                                                                                         ray_address)
+            for i, res in done:
                 results[i] = res
                 bar.update(1)
     finally:
         bar.close()
     return [r for r in results if r is not None]
+
+
+Task = tuple[int, str, dict[str, Any]]
+
+
+def _ray_chunk(payload: tuple[str, Any], tasks: Sequence[Task]) -> list[tuple[int, dict[str, Any]]]:
+    """One Ray task: load the policy once, run a chunk of trials (the same code as a pool worker)."""
+    _init_worker(payload)
+    try:
+        return [_worker_trial(t) for t in tasks]
+    finally:
+        if _W_ENVS is not None:
+            _W_ENVS.close()
+
+
+def _run_ray(payload: tuple[str, Any], tasks: Sequence[Task], workers: int, address: str | None):
+    """Yield ``(index, result)`` of ``tasks`` run as Ray tasks of one CPU each, in chunks (4 per worker).
+
+    ``address=None`` starts a local one-node Ray with ``workers`` CPUs (and shuts it down after);
+    ``"auto"`` or ``"ray://HEAD:10001"`` joins a running cluster, whose nodes must have this package installed.
+    Results are the same as with the process pool: each trial is seeded by its spec.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("engine 'ray' needs Ray: pip install 'ray>=2.9'") from None
+    started = False
+    if not ray.is_initialized():
+        with _single_threaded_children():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=int(workers), include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        n_chunks = max(1, min(len(tasks), 4 * int(workers)))
+        chunks = [list(tasks[j::n_chunks]) for j in range(n_chunks)]
+        remote = ray.remote(num_cpus=1)(_ray_chunk)
+        pending = [remote.remote(payload, c) for c in chunks if c]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield from ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _run_pool(payload: tuple[str, Any], tasks: Sequence[tuple[int, str, dict[str, Any]]], processes: int):
@@ -722,6 +780,8 @@ def sinusoid_protocol(
     conditions: Sequence[tuple[float, float]] = SINUSOID_CONDITIONS,
     steps: int = SINUSOID_STEPS,
     workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> SinusoidResult:
     """The paper's sinusoid test: per (alpha, omega), ``trials`` seeded trials (seeds ``seed + i``) of ``steps`` steps.
@@ -733,7 +793,8 @@ def sinusoid_protocol(
     t0 = time.perf_counter()
     specs = [{"alpha": float(a), "omega": float(w), "seed": int(seed) + i, "steps": int(steps)}
              for a, w in conditions for i in range(n)]
-    rows = run_trials(policy, "sinusoid", specs, workers=workers, progress=progress,
+    rows = run_trials(policy, "sinusoid", specs, workers=workers, engine=engine, ray_address=ray_address,
+                      progress=progress,
                       desc=f"sinusoid {policy_label(policy)}")
     conds = [_summarise_sinusoid(a, w, rows[j * n:(j + 1) * n], int(steps)) for j, (a, w) in enumerate(conditions)]
     return SinusoidResult(conditions=conds, trials=n, steps=int(steps), seed=int(seed), workers=int(workers),
@@ -785,13 +846,16 @@ def step_protocol(
     onset: int = STEP_ONSET,
     target: float = STEP_TARGET,
     workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> StepResult:
     """The paper's step test: goal 0 until ``onset``, then ``target`` rad; ``trials`` seeded trials of ``steps`` steps."""
     n = _check_trials(trials)
     t0 = time.perf_counter()
     specs = [{"seed": int(seed) + i, "steps": int(steps), "onset": int(onset), "target": float(target)} for i in range(n)]
-    rows = run_trials(policy, "step", specs, workers=workers, progress=progress, desc=f"step {policy_label(policy)}")
+    rows = run_trials(policy, "step", specs, workers=workers, engine=engine, ray_address=ray_address,
+                      progress=progress, desc=f"step {policy_label(policy)}")
     done = [r for r in rows if not r["dropped"] and not r["diverged"] and r["steps"] == steps]
     settled = [r for r in rows if r["settled"]]
     best = min(settled, key=lambda r: (r["tst_steps"], abs(r["overshoot_pct"])), default=None)
@@ -820,6 +884,7 @@ def _success_json(protocol: str, n: int, errors: np.ndarray, dropped: list[bool]
 
 def validation_protocol(
     policy: PolicySpec, trials: int = VALIDATION_TRIALS, seed: int = DEFAULT_SEED, workers: int = 1,
+    engine: str = "local", ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """:func:`sequential_validation` as a test run (JSON dict): success over all 3 x ``trials`` goals at 0.1/0.05 rad.
@@ -829,6 +894,7 @@ def validation_protocol(
     n = _check_trials(trials)
     t0 = time.perf_counter()
     rows = run_trials(policy, "validation", [{"seed": int(seed) + i} for i in range(n)], workers=workers,
+                      engine=engine, ray_address=ray_address,
                       progress=progress, desc=f"validation {policy_label(policy)}")
     errors = np.array([[np.nan if e is None else e for e in r["final_errors"]] for r in rows], dtype=np.float64)
     return _success_json("validation", n, errors.ravel(), [r["dropped"] for r in rows],
@@ -838,12 +904,14 @@ def validation_protocol(
 
 def standard_protocol(
     policy: PolicySpec, trials: int = STANDARD_TRIALS, seed: int = DEFAULT_SEED, workers: int = 1,
+    engine: str = "local", ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """:func:`standard_episodes` as a test run (JSON dict): final error under 0.1 / 0.05 rad; a drop is a failure."""
     n = _check_trials(trials)
     t0 = time.perf_counter()
     rows = run_trials(policy, "standard", [{"seed": int(seed) + i} for i in range(n)], workers=workers,
+                      engine=engine, ray_address=ray_address,
                       progress=progress, desc=f"standard {policy_label(policy)}")
     errors = np.array([np.inf if r["dropped"] or r["final_error"] is None else r["final_error"] for r in rows])
     res = _success_json("standard", n, errors, [r["dropped"] for r in rows], 0, int(seed), int(workers),
@@ -854,6 +922,7 @@ def standard_protocol(
 
 def run_protocol(
     policy: PolicySpec, protocol: str, trials: int | None = None, seed: int = DEFAULT_SEED, workers: int = 1,
+    engine: str = "local", ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run one protocol (``"sinusoid"``, ``"step"``, ``"validation"``, ``"standard"``) and return its JSON dict.
@@ -863,7 +932,8 @@ def run_protocol(
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
     n = DEFAULT_TRIALS[protocol] if trials is None else trials
-    kw = {"trials": n, "seed": seed, "workers": workers, "progress": progress}
+    kw = {"trials": n, "seed": seed, "workers": workers, "engine": engine, "ray_address": ray_address,
+          "progress": progress}
     if protocol == "sinusoid":
         return sinusoid_protocol(policy, **kw).to_json()
     if protocol == "step":
@@ -879,6 +949,8 @@ def evaluate_policy(
     trials: int | Mapping[str, int] | None = None,
     seed: int = DEFAULT_SEED,
     workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run several protocols on one policy: ``{"policy", "protocols": {name: json}, "trials", "machine", "wall_s"}``.
@@ -892,7 +964,8 @@ def evaluate_policy(
         n = trials.get(p) if isinstance(trials, Mapping) else trials
         n = DEFAULT_TRIALS[p] if n is None else n
         counts[p] = int(n)
-        out[p] = run_protocol(policy, p, trials=n, seed=seed, workers=workers, progress=progress)
+        out[p] = run_protocol(policy, p, trials=n, seed=seed, workers=workers, engine=engine, ray_address=ray_address,
+                              progress=progress)
     paper = {p: DEFAULT_TRIALS[p] for p in protocols}
     return json_safe({"policy": policy_label(policy), "protocols": out, "trials": counts, "paper_trials": paper,
                       "reduced_trials": any(counts[p] < paper[p] for p in protocols), "seed": seed,
@@ -964,6 +1037,8 @@ def write_results(
     trials: int | Mapping[str, int] | None = None,
     seed: int = DEFAULT_SEED,
     workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
     protocols: Sequence[str] = PROTOCOLS,
 ) -> dict[str, Path]:
@@ -976,7 +1051,8 @@ def write_results(
     out = Path(out_dir)
     paths: dict[str, Path] = {}
     for name in names:
-        res = evaluate_policy(name, protocols=protocols, trials=trials, seed=seed, workers=workers, progress=progress)
+        res = evaluate_policy(name, protocols=protocols, trials=trials, seed=seed, workers=workers, engine=engine,
+                              ray_address=ray_address, progress=progress)
         path = out / f"{_safe_name(name)}.json"
         write_json(res, path)
         paths[name] = path
@@ -1188,9 +1264,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     _load_policy_cli(args.policy)  # a bad name or path fails here, before any worker starts
     progress = not args.no_progress
     if protocol == "all":
-        data = evaluate_policy(args.policy, trials=trials, seed=seed, workers=workers, progress=progress)
+        data = evaluate_policy(args.policy, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                               ray_address=args.ray_address, progress=progress)
     else:
-        data = run_protocol(args.policy, protocol, trials=trials, seed=seed, workers=workers, progress=progress)
+        data = run_protocol(args.policy, protocol, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                            ray_address=args.ray_address, progress=progress)
         data["trials_paper"] = DEFAULT_TRIALS[protocol]
         data["machine"] = machine_info()
     _write_json_cli(data, args.json)
@@ -1254,10 +1332,18 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     trials = _int_arg(args.trials, "--trials", 1)
     seed = _int_arg(args.seed, "--seed", 0)
     workers = _int_arg(args.workers, "--workers", 1)
-    paths = write_results(names, out, trials=trials, seed=seed, workers=workers, progress=not args.no_progress)
+    paths = write_results(names, out, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                          ray_address=args.ray_address, progress=not args.no_progress)
     for p in paths.values():
         print(p)
     return 0
+
+
+def _engine_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--engine", choices=list(ENGINES), default="local",
+                   help="spawned process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')")
+    p.add_argument("--ray-address", default=None,
+                   help="with --engine ray: join this cluster ('auto', 'ray://HEAD:10001'); default: local Ray")
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
@@ -1270,6 +1356,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
                         "validation 50, standard 100")
     p.add_argument("--seed", default=str(DEFAULT_SEED), help=f"first environment seed (default {DEFAULT_SEED})")
     p.add_argument("--workers", default="1", help="worker processes (default 1)")
+    _engine_args(p)
     p.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)
@@ -1291,6 +1378,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--trials", default=None, help="one trial count for every protocol (default: the paper's)")
     b.add_argument("--seed", default=str(DEFAULT_SEED))
     b.add_argument("--workers", default="1")
+    _engine_args(b)
     b.add_argument("--from-json", action="store_true", help="only re-render tables.md from the JSONs in --out")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=_cmd_tables)

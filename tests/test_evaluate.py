@@ -98,6 +98,14 @@ def test_parallel_workers_give_the_same_trials(authors) -> None:
     assert pickled == here[:1]
 
 
+def test_ray_engine_gives_the_same_trials_on_one_local_node() -> None:
+    pytest.importorskip("ray")
+    specs = [{"seed": 3 + i} for i in range(3)]
+    here = ev.run_trials(AUTHORS, "standard", specs, workers=1, progress=False)
+    there = ev.run_trials(AUTHORS, "standard", specs, workers=2, engine="ray", progress=False)
+    assert there == here
+
+
 def test_unpicklable_policy_and_bad_arguments_are_refused() -> None:
     class Local:
         act = staticmethod(lambda obs: np.zeros(20))
@@ -110,6 +118,8 @@ def test_unpicklable_policy_and_bad_arguments_are_refused() -> None:
         ev.sinusoid_protocol("zero", trials=0, progress=False)
     with pytest.raises(ValueError):
         ev.run_trials("zero", "step", [{}], workers=0, progress=False)
+    with pytest.raises(ValueError, match="unknown engine"):
+        ev.run_trials("zero", "step", [{}], engine="spark", progress=False)
 
 
 def test_old_result_objects_still_work(authors) -> None:
@@ -169,6 +179,7 @@ def test_cli_evaluate_standard_to_stdout(capsys) -> None:
     (["evaluate", "--policy", "/no/such/policy.pt", "--protocol", "step"], "unknown policy"),
     (["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "0"], "--trials"),
     (["evaluate", "--policy", "zero", "--protocol", "step", "--workers", "x"], "--workers"),
+    (["evaluate", "--policy", "zero", "--protocol", "step", "--engine", "spark"], "--engine"),
 ])
 def test_cli_evaluate_errors_exit_2_with_one_line(argv, fragment, capsys) -> None:
     assert main(argv) == 2

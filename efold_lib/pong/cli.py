@@ -45,7 +45,7 @@ def _game_args(p: argparse.ArgumentParser) -> None:
                    help="joystick: block angle (rad) that puts the paddle at a wall (default 1.0)")
     p.add_argument("--deadband", type=float, default=None, help="joystick dead-band (rad, default 0.02)")
     p.add_argument("--feedback-gain", type=_gain, default=None,
-                   help="stand-in player's correction by eye per look, in [0, 1] (default 0: open loop, as the published table)")
+                   help="stand-in player's correction by eye per look, in [0, 1] (default 0: open loop)")
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:

@@ -61,7 +61,8 @@ class StandInPlayer:
 
     def __init__(self, joystick: Joystick | None = None, seed: int = 0, look_s: float = 0.2,
                  error_fh_per_s: float = 0.03, operator: StandInOperator | None = None,
-                 feedback_gain: float = DEFAULT_FEEDBACK_GAIN, max_correction_rad: float = 0.6, rest_fh: float = 0.02) -> None:
+                 feedback_gain: float = DEFAULT_FEEDBACK_GAIN, max_correction_rad: float = 0.6,
+                 rest_fh: float = 0.02) -> None:
         for name, v, lo in (("look_s", look_s, 0.0), ("error_fh_per_s", error_fh_per_s, None),
                             ("feedback_gain", feedback_gain, None), ("max_correction_rad", max_correction_rad, None),
                             ("rest_fh", rest_fh, None)):
