@@ -61,6 +61,8 @@ from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 PROGRESS = "progress.csv"
+REPLAY = "replay_buffer.npz"
+"""The replay buffer at the end of a stage (plain NumPy arrays, loaded with ``allow_pickle=False``); never shipped."""
 PROGRESS_FIELDS = [
     "epoch",
     "env_steps",
@@ -122,7 +124,10 @@ class TrainConfig:
     clip_norm: float = 5.0
     """Clip of the normalised inputs."""
     learning_starts: int = 1000
-    """Env steps collected before the first gradient step (also after a resume, the buffer being new)."""
+    """Env steps collected before the first gradient step (also after a resume that could not restore the buffer)."""
+    keep_buffer: bool = True
+    """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
+    1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
     human_goals: bool = True
     """Draw each episode's goal trajectory from :class:`efold_lib.goals.HumanLike` (else upstream's held goal)."""
     human_max_speed: float = 2.0
@@ -563,6 +568,75 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any] | None:
     return None
 
 
+_BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length")
+
+
+def save_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> Path:
+    """Write the model's (HER) replay buffer to ``run_dir/replay_buffer.npz`` atomically (temp file, fsync, rename).
+
+    Only the filled part is written, as plain arrays (no pickle), with ``meta`` = ``[env_steps, buffer_size,
+    n_envs, pos, full]`` so that :func:`load_replay_buffer` uses it only with the checkpoint of the same step.
+    """
+    buf = model.replay_buffer
+    n = buf.buffer_size if buf.full else buf.pos
+    arrays: dict[str, np.ndarray] = {
+        "meta": np.array([env_steps, buf.buffer_size, buf.n_envs, buf.pos, int(buf.full)], dtype=np.int64),
+        "current_ep_start": np.asarray(buf._current_ep_start),
+    }
+    for key, v in buf.observations.items():
+        arrays[f"obs.{key}"] = v[:n]
+    for key, v in buf.next_observations.items():
+        arrays[f"next.{key}"] = v[:n]
+    for name in _BUFFER_ARRAYS:
+        arrays[name] = getattr(buf, name)[:n]
+    final = Path(run_dir) / REPLAY
+    tmp = Path(run_dir) / (REPLAY + ".new")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    return final
+
+
+def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
+    """Restore ``run_dir/replay_buffer.npz`` into the model's buffer; returns the transitions restored (0: none).
+
+    The file is used only when it was written at ``env_steps`` (the checkpoint being resumed) for a buffer of the
+    same size; a stale, foreign or damaged file is reported and ignored (the run then starts with an empty buffer).
+    Loads with ``allow_pickle=False``: no code in the file runs.
+    """
+    import zipfile
+
+    path = Path(run_dir) / REPLAY
+    if not path.exists():
+        return 0
+    buf = model.replay_buffer
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = [int(x) for x in z["meta"]]
+            if meta[:3] != [int(env_steps), buf.buffer_size, buf.n_envs]:
+                print(f"warning: {path} is from step {meta[0]} (buffer {meta[1]} x {meta[2]}), the checkpoint from "
+                      f"step {env_steps}: not used, starting with an empty buffer")
+                return 0
+            pos, full = meta[3], bool(meta[4])
+            n = buf.buffer_size if full else pos
+            pairs = [(buf.observations[k], z[f"obs.{k}"]) for k in buf.observations]
+            pairs += [(buf.next_observations[k], z[f"next.{k}"]) for k in buf.next_observations]
+            pairs += [(getattr(buf, name), z[name]) for name in _BUFFER_ARRAYS]
+            for dst, src in pairs:
+                if src.shape != (n, *dst.shape[1:]):
+                    raise ValueError(f"array of shape {src.shape}, expected {(n, *dst.shape[1:])}")
+            for dst, src in pairs:
+                dst[:n] = src
+            buf._current_ep_start[:] = z["current_ep_start"]
+            buf.pos, buf.full = pos, full
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        print(f"warning: {path} cannot be used ({exc}); starting with an empty buffer")
+        return 0
+    return n
+
+
 def restore(model: Any, venv: VecNormalize, payload: dict[str, Any]) -> dict[str, Any]:
     model.policy.load_state_dict(payload["policy"])
     if hasattr(model, "invalidate_numpy_actor"):
@@ -639,15 +713,21 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
     model = build_model(cfg, venv)
     payload = load_checkpoint(run_dir)
     state: dict[str, Any] = {"epoch": 0, "env_steps": 0, "gradient_steps": 0, "wall_clock_s": 0.0, "stages": 0,
-                             "best_success_01": -1.0}
+                             "best_success_01": -1.0, "buffer_losses": 0}
     if payload is not None:
         saved_cfg = TrainConfig.from_json(json.loads(payload["config"]))
         if (saved_cfg.reward, saved_cfg.algo, saved_cfg.seed) != (cfg.reward, cfg.algo, cfg.seed):
             raise ValueError(f"{run_dir} holds a run of {saved_cfg.reward}/{saved_cfg.algo}/seed {saved_cfg.seed}")
         state.update(restore(model, venv, payload))
-        # the buffer is not in the checkpoint: collect fresh data before updating again
-        model.learning_starts = model.num_timesteps + cfg.learning_starts
-        print(f"resumed {run_dir} at epoch {state['epoch']} ({state['env_steps']} env steps) from {payload['path']}")
+        kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
+        if "buffer_losses" not in state:  # a checkpoint from before buffers were kept: every resume lost it
+            state["buffer_losses"] = max(0, int(state.get("stages", 1)) - 1)
+        if not kept:
+            # no buffer to go on with: collect fresh data before updating again
+            model.learning_starts = model.num_timesteps + cfg.learning_starts
+            state["buffer_losses"] = int(state["buffer_losses"]) + 1
+        print(f"resumed {run_dir} at epoch {state['epoch']} ({state['env_steps']} env steps) from {payload['path']}"
+              f"; replay buffer: {f'{kept} transitions restored' if kept else 'empty'}")
     state["stages"] = int(state.get("stages", 0)) + 1
     rows = _read_progress(run_dir / PROGRESS, state["epoch"])
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
@@ -697,6 +777,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
             if max_minutes is not None and time.time() - stage_start > 60.0 * max_minutes:
                 print(f"stopping after epoch {state['epoch']}: the {max_minutes} min budget of this stage is spent")
                 break
+        if cfg.keep_buffer and state["epoch"] < cfg.epochs:  # a later stage goes on from this buffer
+            save_replay_buffer(run_dir, model, state["env_steps"])
     finally:
         if bar is not None:
             bar.close()
@@ -796,10 +878,19 @@ def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) 
         "gradient_steps": state["gradient_steps"],
         "wall_clock_hours": round(state["wall_clock_s"] / 3600.0, 3),
         "training_stages": state.get("stages", 1),
-        "replay_buffer_note": "the replay buffer is not kept between stages; each resumed stage starts with an empty buffer",
+        "replay_buffer_note": _buffer_note(state),
         "validation": {k: row[k] for k in ("success_01", "success_005", "drops", "standard_success", "standard_drops")},
         "versions": versions(),
     }
+
+
+def _buffer_note(state: dict[str, Any]) -> str:
+    resumes = max(0, int(state.get("stages", 1)) - 1)
+    lost = int(state.get("buffer_losses", resumes))
+    if resumes == 0:
+        return "trained in one stage (one replay buffer throughout)"
+    return (f"{resumes} resume(s); the replay buffer was restored at {resumes - lost} and lost at {lost} "
+            "(those stages started with an empty buffer)")
 
 
 def _save_policy_dir(policy: Any, directory: Path, meta: dict[str, Any]) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import math
 
 import numpy as np
@@ -210,6 +211,37 @@ def test_short_real_training_run_and_resume(tmp_path):
     again = train(cfg, tmp_path, progress=False)
     assert again.epochs == 2 and again.env_steps > result.env_steps
     assert len(list(csv.DictReader(open(tmp_path / "progress.csv")))) == 2
+
+
+def test_a_staged_run_keeps_its_replay_buffer(tmp_path, capsys):
+    from efold_lib.train import REPLAY, load_replay_buffer
+
+    cfg = TrainConfig(**{**TINY, "epochs": 3, "reward": "sparse", "eval_every": 3})
+    first = train(cfg, tmp_path, progress=False, max_minutes=0.0)  # stops after one epoch: a stage
+    assert first.epochs == 1 and (tmp_path / REPLAY).exists()
+    with np.load(tmp_path / REPLAY, allow_pickle=False) as z:
+        saved_actions = z["actions"].copy()
+        assert int(z["meta"][0]) == first.env_steps and len(saved_actions) == first.env_steps
+    # the buffer a resumed model gets is the one the stage left, transition for transition
+    cfg_, venv, model = _model(**{"epochs": 3, "reward": "sparse"})
+    assert load_replay_buffer(tmp_path, model, first.env_steps) == first.env_steps
+    np.testing.assert_array_equal(model.replay_buffer.actions[:first.env_steps], saved_actions)
+    assert model.replay_buffer.pos == first.env_steps
+    # a buffer from another step is not used with this checkpoint
+    assert load_replay_buffer(tmp_path, model, first.env_steps + 1) == 0
+    capsys.readouterr()
+    second = train(cfg, tmp_path, progress=False, max_minutes=0.0)
+    assert second.epochs == 2
+    assert f"{first.env_steps} transitions restored" in capsys.readouterr().out
+    assert json.loads((tmp_path / "config.json").read_text())["keep_buffer"] is True
+    # a damaged buffer file is reported and ignored: the run goes on with an empty buffer
+    (tmp_path / REPLAY).write_bytes(b"not a zip")
+    third = train(cfg, tmp_path, progress=False)
+    assert third.epochs == 3
+    out = capsys.readouterr().out
+    assert "cannot be used" in out and "replay buffer: empty" in out
+    side = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert "restored at 1 and lost at 1" in side["metadata"]["replay_buffer_note"]
 
 
 def test_resume_refuses_a_different_run(tmp_path):
