@@ -80,6 +80,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ray-address", default=None, help="join this Ray cluster ('auto', 'ray://HEAD:10001')")
     p.add_argument("--max-minutes", type=positive_float, default=None, help="stop cleanly after the epoch that crosses this budget")
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
+    p.add_argument("--target-clip", choices=["recipe", "reward_range"], default="recipe",
+                   help="critic target clip: [-1/(1-gamma), 0] (the public HER recipe, default) or the reward's range")
     p.add_argument("--no-keep-buffer", action="store_true",
                    help="do not write the replay buffer at the end of a stage (about 1.3 kB per transition)")
     p.add_argument("--no-progress", action="store_true")
@@ -94,7 +96,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         for seed in args.seed:
             cfg = TrainConfig(reward=reward, algo=args.algo, seed=seed, epochs=args.epochs, eval_every=args.eval_every,
                               threads=args.threads, human_goals=args.goals == "human", n_envs=args.envs,
-                              keep_buffer=not args.no_keep_buffer)
+                              keep_buffer=not args.no_keep_buffer, target_clip=args.target_clip)
             if args.cycles is not None:
                 cfg.cycles_per_epoch = args.cycles
             if args.val_trials is not None:

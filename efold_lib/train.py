@@ -10,7 +10,9 @@ PyTorch HER implementation the authors built on), on stable-baselines3:
 * exploration: Gaussian action noise 0.2 plus, with probability 0.3, a uniform
   random action (:class:`EfoldDDPG`);
 * actor loss ``-Q + 1.0 * mean(a^2)`` (action L2), critic target clipped to
-  the return range (``[-1/(1-gamma), 0]`` for the sparse reward);
+  ``[-1/(1-gamma), 0]`` for both rewards, as the public implementation does
+  (``TrainConfig.target_clip``; the first dense run used the dense reward's
+  own range, ``[-157, 50]``, and its critic drifted to Q = +28);
 * inputs: raw observation and goal clipped to +-200, normalised by running
   mean/std and clipped to +-5 (``VecNormalize`` on ``observation`` and
   ``desired_goal``); the networks see only ``[observation, desired_goal]``
@@ -61,6 +63,7 @@ from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 PROGRESS = "progress.csv"
+TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 REPLAY = "replay_buffer.npz"
 """The replay buffer at the end of a stage (plain NumPy arrays, loaded with ``allow_pickle=False``); never shipped."""
 PROGRESS_FIELDS = [
@@ -125,6 +128,10 @@ class TrainConfig:
     """Clip of the normalised inputs."""
     learning_starts: int = 1000
     """Env steps collected before the first gradient step (also after a resume that could not restore the buffer)."""
+    target_clip: str = "recipe"
+    """Clip of the critic's TD target: ``"recipe"`` = ``[-1/(1-gamma), 0]`` as the public HER implementation
+    does for every reward (``clip_return``, ``clip_pos_returns``); ``"reward_range"`` = the discounted range of the
+    reward, ``[r_min, r_max] / (1-gamma)`` (``[-157, 50]`` for the dense reward), what runs before this field used."""
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
@@ -159,6 +166,7 @@ class TrainConfig:
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in d.items() if k in known}
+        kw.setdefault("target_clip", "reward_range")  # a run saved before the field: what it was trained with
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
@@ -172,6 +180,8 @@ class TrainConfig:
                      "n_envs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.target_clip not in TARGET_CLIPS:
+            raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
         if self.episodes_per_cycle % self.n_envs:
             raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
                              f"({self.n_envs})")
@@ -368,7 +378,9 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
-    """The critic target's clip: the range of discounted returns of the reward."""
+    """The critic target's clip (see :attr:`TrainConfig.target_clip`)."""
+    if cfg.target_clip == "recipe":
+        return (-1.0 / (1.0 - cfg.gamma), 0.0)
     lo, hi = env.reward_range
     return (lo / (1.0 - cfg.gamma), hi / (1.0 - cfg.gamma))
 
@@ -718,6 +730,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         saved_cfg = TrainConfig.from_json(json.loads(payload["config"]))
         if (saved_cfg.reward, saved_cfg.algo, saved_cfg.seed) != (cfg.reward, cfg.algo, cfg.seed):
             raise ValueError(f"{run_dir} holds a run of {saved_cfg.reward}/{saved_cfg.algo}/seed {saved_cfg.seed}")
+        changed = {k: (v, cfg.to_json()[k]) for k, v in saved_cfg.to_json().items()
+                   if k not in ("epochs", "threads") and v != cfg.to_json()[k]}
+        if changed:
+            print(f"note: {run_dir} resumes with changed settings: "
+                  + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
         state.update(restore(model, venv, payload))
         kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
         if "buffer_losses" not in state:  # a checkpoint from before buffers were kept: every resume lost it
@@ -921,8 +938,11 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
 
 def curve_name(cfg: dict[str, Any]) -> str:
     """The name of a run's curve in ``data/training/``: ``<algo>_<reward>_seed<S>``, plus ``_upstream_goals`` when it
-    trained on upstream's held goals instead of the human-like ones."""
+    trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
+    recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
+    if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
+        tail += "_recipe_clip"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

@@ -131,11 +131,33 @@ def test_action_l2_penalty_shrinks_actions():
     assert mean_abs_action(100.0) < 0.5 * mean_abs_action(0.0)
 
 
-def test_critic_target_clip_is_the_return_range():
+def test_critic_target_clip_follows_the_recipe_or_the_return_range():
     _, venv, model = _model(reward="sparse")
     assert model.q_clip == pytest.approx((-1 / (1 - 0.98), 0.0))
-    _, venv, dense = _model(reward="dense")
-    assert dense.q_clip == pytest.approx((-math.pi / 0.02, 1.0 / 0.02))
+    _, venv, dense = _model(reward="dense")  # the recipe clips every reward to [-1/(1-gamma), 0]
+    assert dense.q_clip == pytest.approx((-1 / (1 - 0.98), 0.0))
+    _, venv, ranged = _model(reward="dense", target_clip="reward_range")
+    assert ranged.q_clip == pytest.approx((-math.pi / 0.02, 1.0 / 0.02))
+    # a config saved before the field existed resumes with the clip it was trained with
+    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
+    assert TrainConfig.from_json(old).target_clip == "reward_range"
+    with pytest.raises(ValueError, match="target_clip"):
+        TrainConfig(target_clip="none").validate()
+
+
+def test_curve_names_tell_the_variants_apart():
+    from efold_lib.train import curve_name
+
+    def name(**kw):
+        return curve_name(TrainConfig(**kw).to_json())
+
+    assert name(reward="sparse", seed=2) == "ddpg_sparse_seed2"
+    assert name(reward="sparse", human_goals=False) == "ddpg_sparse_seed0_upstream_goals"
+    assert name(reward="dense") == "ddpg_dense_seed0_recipe_clip"
+    assert name(reward="dense", target_clip="reward_range") == "ddpg_dense_seed0"
+    assert name(reward="sparse", target_clip="reward_range") == name(reward="sparse")  # the same clip for sparse
+    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
+    assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
 
 
 def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
