@@ -132,6 +132,24 @@ def test_loop_timing_on_a_fake_clock():
     assert m2["loop_ms_p99"] == pytest.approx(2.0, abs=1e-6)
 
 
+def test_runs_freeze_the_garbage_collector_unless_told_not_to():
+    import gc
+
+    def frozen_after(freeze_gc: bool) -> int:
+        gc.unfreeze()
+        clock = FakeClock()
+        loop = TeleopLoop(ClockPolicy(clock, base=0.002), SliderSource(SimpleNamespace(value=0.3)), env=FakeEnv(),
+                          clock=clock, freeze_gc=freeze_gc)
+        loop.run(0.2)
+        return gc.get_freeze_count()
+
+    try:
+        assert frozen_after(False) == 0
+        assert frozen_after(True) > 1000  # the interpreter's objects (modules, torch, numpy) are out of reach
+    finally:
+        gc.unfreeze()
+
+
 def test_loop_resyncs_when_far_behind():
     clock = FakeClock()
     policy = ClockPolicy(clock, base=0.001, costs={3: 0.2})  # one 200 ms hiccup

@@ -15,6 +15,15 @@ compute time and paces real time. Compute time of a step = source (sensor) + saf
 exceeds the 40 ms budget is an **overrun**; a real-time step that starts more than one period
 late is **late** (the schedule then resyncs instead of bursting).
 
+**Garbage-collector pauses.** CPython's full (generation 2) collection walks every tracked object; after
+importing torch, MuJoCo and the sensors that is about 200,000 objects, and one such collection took 83 ms
+on the 2-core test machine, once every 28,000 steps or so (about 19 minutes of teleoperation): the one
+overrun of the first 30-minute soaks. With ``freeze_gc=True`` (default) :meth:`run` and :meth:`run_async`
+call :func:`gc.collect` and then :func:`gc.freeze` when they start (before the first deadline), which moves every object that exists then into a permanent
+generation the collector no longer walks; a full collection then walks only what the session itself made
+(its records). Objects are still freed by reference counting as usual; only reference cycles among the
+frozen objects would wait for :func:`gc.unfreeze`.
+
 A dropped block (or a MuJoCo divergence) stops the loop: ``loop.stopped_reason`` says so and
 :meth:`TeleopLoop.reset` starts over. :meth:`TeleopLoop.estop` latches the safety layer's
 emergency stop: the simulation is frozen (no policy, no physics) until :meth:`TeleopLoop.reset`.
@@ -23,6 +32,7 @@ emergency stop: the simulation is frozen (no policy, no physics) until :meth:`Te
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import time
 from collections.abc import Callable
@@ -167,6 +177,8 @@ class TeleopLoop:
         max_records: keep at most about this many step records (and actions), the newest (``None``: all). Long
             sessions (a 30-minute soak) set it so that memory stays bounded; the tracking metrics then cover the
             kept window, while step counts, overruns and safety counters cover the whole session.
+        freeze_gc: call :func:`gc.freeze` when a run starts (see the module docstring: it keeps full garbage
+            collections, which otherwise cost more than a 40 ms step here, out of the loop).
     """
 
     def __init__(
@@ -183,6 +195,7 @@ class TeleopLoop:
         budget_s: float = DT,
         keep_actions: bool = True,
         max_records: int | None = None,
+        freeze_gc: bool = True,
     ) -> None:
         if env is None:
             from efold_lib.env import make_env
@@ -207,6 +220,7 @@ class TeleopLoop:
         if max_records is not None and (isinstance(max_records, bool) or int(max_records) < 1):
             raise ValueError(f"max_records must be >= 1 or None, got {max_records!r}")
         self.max_records = None if max_records is None else int(max_records)
+        self.freeze_gc = bool(freeze_gc)
         self._pending_events: list[str] = []
         self.reset()
 
@@ -330,6 +344,12 @@ class TeleopLoop:
         return rec
 
     # ------------------------------------------------------------------ runs
+    def _prepare_run(self) -> None:
+        self.running = True
+        if self.freeze_gc:  # collect once now, before the first deadline, then freeze what is left:
+            gc.collect()  # no full-collection pause mid-session (see the module docstring)
+            gc.freeze()
+
     def run(self, seconds: float, realtime: bool = False, should_stop: Callable[[], bool] | None = None
             ) -> dict[str, Any]:
         """Run ``seconds`` of control time (``round(seconds / DT)`` steps) or until stopped; returns :meth:`metrics`.
@@ -338,7 +358,7 @@ class TeleopLoop:
         e-stopped the loop keeps ticking (nothing moves) until the time is up.
         """
         n = int(round(float(seconds) / DT))
-        self.running = True
+        self._prepare_run()
         clock = self.clock
         deadline = clock.now()
         for _ in range(n):
@@ -363,7 +383,7 @@ class TeleopLoop:
         ``seconds=None`` runs until :meth:`stop`. With ``realtime=False`` it still yields (``sleep(0)``) every step.
         """
         n = math.inf if seconds is None else int(round(float(seconds) / DT))
-        self.running = True
+        self._prepare_run()
         clock = self.clock
         deadline = clock.now()
         done = 0
