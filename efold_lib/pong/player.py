@@ -41,8 +41,9 @@ __all__ = ["DEFAULT_FEEDBACK_GAIN", "StandInPlayer"]
 DEFAULT_FEEDBACK_GAIN = 0.0
 """The stand-in player's correction by eye per look (see the module docstring). 0, open loop, is what the
 published tables use; measured here, correction by eye did not help a policy that stalls short of its goal
-(``best`` + camera, seeds 0..4: 20 hits with gain 0.5 against 21 open loop, and 10x the tracking MSE, because
-the pushed goals lie further from where the policy can bring the block)."""
+(``best`` + camera, seeds 0..4: 23 hits with gain 0.5 against 24 open loop for the epoch-152 ``best``, 20 against
+21 for the earlier epoch-48 one, whose tracking MSE grew 10x, because the pushed goals lie further from where the
+policy can bring the block)."""
 
 
 class StandInPlayer:
