@@ -166,7 +166,8 @@ class TrainConfig:
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in d.items() if k in known}
-        kw.setdefault("target_clip", "reward_range")  # a run saved before the field: what it was trained with
+        # a run saved before the field: what it was trained with (for sparse the two clips are the same)
+        kw.setdefault("target_clip", "recipe" if kw.get("reward") == "sparse" else "reward_range")
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)

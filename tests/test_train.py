@@ -141,6 +141,8 @@ def test_critic_target_clip_follows_the_recipe_or_the_return_range():
     # a config saved before the field existed resumes with the clip it was trained with
     old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
     assert TrainConfig.from_json(old).target_clip == "reward_range"
+    old_sparse = {k: v for k, v in TrainConfig(reward="sparse").to_json().items() if k != "target_clip"}
+    assert TrainConfig.from_json(old_sparse).target_clip == "recipe"  # the same clip: no change to report on resume
     with pytest.raises(ValueError, match="target_clip"):
         TrainConfig(target_clip="none").validate()
 
