@@ -736,9 +736,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         if changed:
             print(f"note: {run_dir} resumes with changed settings: "
                   + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
-        state.update(restore(model, venv, payload))
+        saved_state = restore(model, venv, payload)
+        state.update(saved_state)
         kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
-        if "buffer_losses" not in state:  # a checkpoint from before buffers were kept: every resume lost it
+        if "buffer_losses" not in saved_state:  # a checkpoint from before buffers were kept: every resume lost it
             state["buffer_losses"] = max(0, int(state.get("stages", 1)) - 1)
         if not kept:
             # no buffer to go on with: collect fresh data before updating again

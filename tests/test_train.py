@@ -268,6 +268,29 @@ def test_a_staged_run_keeps_its_replay_buffer(tmp_path, capsys):
     assert "restored at 1 and lost at 1" in side["metadata"]["replay_buffer_note"]
 
 
+def test_a_checkpoint_from_before_kept_buffers_counts_every_resume_as_lost(tmp_path):
+    import os
+
+    from efold_lib.train import REPLAY, _atomic_torch_save, payload_digest, read_checkpoint
+
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "reward": "sparse", "eval_every": 2})
+    train(cfg, tmp_path, progress=False, max_minutes=0.0)
+    path = tmp_path / CHECKPOINT  # make it look like an old one: 3 stages, no buffer count, no buffer file
+    p = read_checkpoint(path)
+    st = json.loads(p["state"])
+    st.pop("buffer_losses")
+    st["stages"] = 3
+    p["state"] = json.dumps(st)
+    p.pop("path")
+    p["sha256"] = payload_digest(p)
+    _atomic_torch_save(p, tmp_path / "old.pt")
+    os.replace(tmp_path / "old.pt", path)
+    (tmp_path / REPLAY).unlink()
+    train(cfg, tmp_path, progress=False)
+    state = json.loads(read_checkpoint(path)["state"])
+    assert state["stages"] == 4 and state["buffer_losses"] == 3
+
+
 def test_resume_refuses_a_different_run(tmp_path):
     train(TrainConfig(**{**TINY, "epochs": 1, "cycles_per_epoch": 1, "reward": "sparse"}), tmp_path, progress=False)
     with pytest.raises(ValueError, match="holds a run"):
