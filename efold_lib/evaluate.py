@@ -678,19 +678,9 @@ def _run_ray(payload: tuple[str, Any], tasks: Sequence[Task], workers: int, addr
     ``"auto"`` or ``"ray://HEAD:10001"`` joins a running cluster, whose nodes must have this package installed.
     Results are the same as with the process pool: each trial is seeded by its spec.
     """
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("engine 'ray' needs Ray: pip install 'ray>=2.9'") from None
-    started = False
-    if not ray.is_initialized():
-        with _single_threaded_children():
-            if address:
-                ray.init(address=address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=int(workers), include_dashboard=False, log_to_driver=False)
-        started = True
-    try:
+    from efold_lib.engines import ray_session
+
+    with _single_threaded_children(), ray_session(workers, address) as ray:  # local workers: one BLAS thread
         n_chunks = max(1, min(len(tasks), 4 * int(workers)))
         chunks = [list(tasks[j::n_chunks]) for j in range(n_chunks)]
         remote = ray.remote(num_cpus=1)(_ray_chunk)
@@ -698,9 +688,6 @@ def _run_ray(payload: tuple[str, Any], tasks: Sequence[Task], workers: int, addr
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
             yield from ray.get(ready[0])
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def _run_pool(payload: tuple[str, Any], tasks: Sequence[tuple[int, str, dict[str, Any]]], processes: int):

@@ -859,18 +859,9 @@ def sweep(
                     progress(results[-1])
             return results
     if engine == "ray":
-        try:
-            import ray
-        except ImportError:
-            raise RuntimeError("engine 'ray' needs Ray: pip install 'ray>=2.9'") from None
-        started = False
-        if not ray.is_initialized():
-            if ray_address:
-                ray.init(address=ray_address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=int(workers), include_dashboard=False, log_to_driver=False)
-            started = True
-        try:
+        from efold_lib.engines import ray_session
+
+        with ray_session(workers, ray_address) as ray:
             remote = ray.remote(_sweep_job)
             refs = [remote.options(num_cpus=TrainConfig.from_json(j[0]).n_envs).remote(*j) for j in jobs]
             results = []
@@ -879,9 +870,6 @@ def sweep(
                 if progress:
                     progress(results[-1])
             return results
-        finally:
-            if started:
-                ray.shutdown()
     raise ValueError(f"unknown engine {engine!r}; use 'local' or 'ray'")
 
 
