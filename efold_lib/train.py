@@ -448,13 +448,18 @@ def export_policy(model: Any, venv: VecNormalize, cfg: TrainConfig) -> Any:
 
 
 # ---------------------------------------------------------------------------- checkpoints
-def _atomic_torch_save(obj: Any, path: Path) -> None:
+def _atomic_write(path: Path, write: Any) -> None:
+    """``write(file)`` into a temp file next to ``path``, fsync, then rename over ``path``: never a partial file."""
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
-        th.save(obj, f)
+        write(f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    _atomic_write(path, lambda f: th.save(obj, f))
 
 
 def payload_digest(payload: dict[str, Any]) -> str:
@@ -603,12 +608,7 @@ def save_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> Path:
     for name in _BUFFER_ARRAYS:
         arrays[name] = getattr(buf, name)[:n]
     final = Path(run_dir) / REPLAY
-    tmp = Path(run_dir) / (REPLAY + ".new")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
+    _atomic_write(final, lambda f: np.savez(f, **arrays))
     return final
 
 
@@ -731,8 +731,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         saved_cfg = TrainConfig.from_json(json.loads(payload["config"]))
         if (saved_cfg.reward, saved_cfg.algo, saved_cfg.seed) != (cfg.reward, cfg.algo, cfg.seed):
             raise ValueError(f"{run_dir} holds a run of {saved_cfg.reward}/{saved_cfg.algo}/seed {saved_cfg.seed}")
-        changed = {k: (v, cfg.to_json()[k]) for k, v in saved_cfg.to_json().items()
-                   if k not in ("epochs", "threads") and v != cfg.to_json()[k]}
+        now = cfg.to_json()
+        changed = {k: (v, now[k]) for k, v in saved_cfg.to_json().items()
+                   if k not in ("epochs", "threads") and v != now[k]}
         if changed:
             print(f"note: {run_dir} resumes with changed settings: "
                   + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
