@@ -930,6 +930,46 @@ def run_protocol(
     return standard_protocol(policy, **kw)
 
 
+SELECTION_SEED = 30_000
+"""First seed of the selection set of :func:`rank_policies`: apart from training's validation (10_000 ...) and the
+test protocols (20_000 ...), so a checkpoint picked on it is still scored on unseen trials by the tables."""
+
+
+def rank_policies(
+    candidates: Sequence[PolicySpec], protocol: str = "validation", trials: int = 150, seed: int = SELECTION_SEED,
+    workers: int = 1, engine: str = "local", ray_address: str | None = None, progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Score every candidate on the same ``trials`` of ``protocol`` (``"validation"`` or ``"standard"``) and rank them.
+
+    The use: pick a run's final policy among its kept epochs (``top/epoch_NNNN``, :attr:`TrainConfig.keep_top`) on a
+    selection set larger than training's 50 trials and disjoint from the test seeds, instead of trusting the single
+    highest training validation, which overstates the policy (the winner's curse). Ranked by success@0.1, then
+    success@0.05, then fewer drops. Each row: ``{rank, policy, epoch, training_success_01, success_rate_0.1,
+    success_rate_0.05, drops, trials}``; ``epoch`` and ``training_success_01`` come from the sidecar when present.
+    """
+    from efold_lib.policies import load_policy
+
+    if protocol not in ("validation", "standard"):
+        raise ValueError(f"rank_policies ranks on validation or standard, got {protocol!r}")
+    if not candidates:
+        raise ValueError("no candidates to rank")
+    rows = []
+    for cand in candidates:
+        pol = load_policy(cand) if isinstance(cand, (str, os.PathLike)) else cand
+        meta = getattr(pol, "metadata", {}) or {}
+        meta = meta.get("metadata", meta)  # a shipped policy: the sidecar, whose "metadata" the trainer wrote
+        res = run_protocol(cand, protocol, trials=trials, seed=seed, workers=workers, engine=engine,
+                           ray_address=ray_address, progress=progress)
+        rows.append({"policy": policy_label(cand), "epoch": meta.get("epoch"),
+                     "training_success_01": (meta.get("validation") or {}).get("success_01"),
+                     "success_rate_0.1": res["success_rate_0.1"], "success_rate_0.05": res["success_rate_0.05"],
+                     "drops": res["drops"], "trials": res["trials"], "protocol": protocol, "seed": int(seed)})
+    rows.sort(key=lambda r: (r["success_rate_0.1"], r["success_rate_0.05"], -r["drops"]), reverse=True)
+    for i, r in enumerate(rows, 1):
+        r["rank"] = i
+    return rows
+
+
 def evaluate_policy(
     policy: PolicySpec,
     protocols: Sequence[str] = PROTOCOLS,
@@ -1242,11 +1282,13 @@ def _write_json_cli(data: Any, out: str) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from efold_lib.cli import CliError
 
-    protocol = args.protocol
+    if args.rank:
+        return _cmd_rank(args)
+    protocol = args.protocol or "all"
     if protocol not in (*PROTOCOLS, "all"):
         raise CliError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}, all")
     trials = _int_arg(args.trials, "--trials", 1)
-    seed = _int_arg(args.seed, "--seed", 0)
+    seed = _int_arg(args.seed, "--seed", 0) if args.seed is not None else DEFAULT_SEED
     workers = _int_arg(args.workers, "--workers", 1)
     _load_policy_cli(args.policy)  # a bad name or path fails here, before any worker starts
     progress = not args.no_progress
@@ -1259,6 +1301,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         data["trials_paper"] = DEFAULT_TRIALS[protocol]
         data["machine"] = machine_info()
     _write_json_cli(data, args.json)
+    return 0
+
+
+def _cmd_rank(args: argparse.Namespace) -> int:
+    from efold_lib.cli import CliError
+
+    protocol = args.protocol or "validation"
+    if protocol not in ("validation", "standard"):
+        raise CliError(f"--rank ranks on validation or standard, got {protocol!r}")
+    trials = _int_arg(args.trials, "--trials", 1) if args.trials is not None else 150
+    seed = _int_arg(args.seed, "--seed", 0) if args.seed is not None else SELECTION_SEED
+    workers = _int_arg(args.workers, "--workers", 1)
+    for spec in args.rank:
+        _load_policy_cli(spec)  # every candidate loads before the first trial runs
+    ranking = rank_policies(args.rank, protocol=protocol, trials=trials, seed=seed, workers=workers,
+                            engine=args.engine, ray_address=args.ray_address, progress=not args.no_progress)
+    _write_json_cli({"ranking": ranking, "machine": machine_info()}, args.json)
     return 0
 
 
@@ -1336,12 +1395,17 @@ def _engine_args(p: argparse.ArgumentParser) -> None:
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``evaluate``, ``track`` and ``tables`` to ``python -m efold_lib`` (called by :mod:`efold_lib.cli`)."""
     p = sub.add_parser("evaluate", help="run a test protocol (sinusoid, step, validation, standard, all) -> JSON")
-    p.add_argument("--policy", required=True, help="policy name (efold-authors, dense, ...) or path")
-    p.add_argument("--protocol", default="all", help="sinusoid | step | validation | standard | all (default all)")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--policy", help="policy name (efold-authors, dense, ...) or path")
+    who.add_argument("--rank", nargs="+", metavar="POLICY",
+                     help="rank several policies (e.g. a run's top/epoch_* folders) on one selection set of "
+                          f"validation (default) or standard trials; default seed {SELECTION_SEED}, 150 trials")
+    p.add_argument("--protocol", default=None,
+                   help="sinusoid | step | validation | standard | all (default all; with --rank: validation)")
     p.add_argument("--trials", default=None,
                    help="trials (per sinusoid condition); default the paper's: sinusoid 50, step 200, "
                         "validation 50, standard 100")
-    p.add_argument("--seed", default=str(DEFAULT_SEED), help=f"first environment seed (default {DEFAULT_SEED})")
+    p.add_argument("--seed", default=None, help=f"first environment seed (default {DEFAULT_SEED})")
     p.add_argument("--workers", default="1", help="worker processes (default 1)")
     _engine_args(p)
     p.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")

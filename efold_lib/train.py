@@ -65,6 +65,7 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 PROGRESS = "progress.csv"
 TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 REPLAY = "replay_buffer.npz"
+TOP = "top"
 """The replay buffer at the end of a stage (plain NumPy arrays, loaded with ``allow_pickle=False``); never shipped."""
 PROGRESS_FIELDS = [
     "epoch",
@@ -135,6 +136,10 @@ class TrainConfig:
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
+    keep_top: int = 5
+    """Keep the exported policies of this many best-validated epochs in ``top/epoch_NNNN`` of the run folder (0: none),
+    so the final pick can be re-validated on a held-out selection set (:func:`efold_lib.evaluate.rank_policies`)
+    instead of trusting the single noisy maximum of the training validation."""
     human_goals: bool = True
     """Draw each episode's goal trajectory from :class:`efold_lib.goals.HumanLike` (else upstream's held goal)."""
     human_max_speed: float = 2.0
@@ -788,6 +793,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
                 if val.success_01 > state["best_success_01"]:
                     state["best_success_01"] = val.success_01
                     _save_policy_dir(policy, run_dir / "best", meta)
+                if cfg.keep_top > 0:
+                    _keep_top(run_dir / TOP, policy, meta, rows, cfg.keep_top)
                 if bar is not None:
                     bar.set_postfix(succ=f"{val.success_01:.2f}", std=f"{std.success:.2f}", drops=val.drops)
             state["wall_clock_s"] = time.time() - start_wall
@@ -901,6 +908,21 @@ def _buffer_note(state: dict[str, Any]) -> str:
             "(those stages started with an empty buffer)")
 
 
+def _keep_top(top_dir: Path, policy: Any, meta: dict[str, Any], rows: list[dict[str, Any]], k: int) -> None:
+    """Save this epoch's policy under ``top_dir/epoch_NNNN`` and keep only the ``k`` best-validated epochs there
+    (ranked by success@0.1, then success@0.05, then fewer drops; a tie keeps the later epoch)."""
+    def key(r: dict[str, Any]) -> tuple[float, float, float, int]:
+        return float(r["success_01"]), float(r["success_005"]), -float(r["drops"]), int(float(r["epoch"]))
+
+    keep = {int(float(r["epoch"])) for r in sorted(rows, key=key, reverse=True)[:k]}
+    epoch = int(meta["epoch"])
+    if epoch in keep:
+        _save_policy_dir(policy, top_dir / f"epoch_{epoch:04d}", meta)
+    for old in top_dir.glob("epoch_*") if top_dir.exists() else ():
+        if old.is_dir() and int(old.name.split("_")[1]) not in keep:
+            shutil.rmtree(old)
+
+
 def _save_policy_dir(policy: Any, directory: Path, meta: dict[str, Any]) -> None:
     from efold_lib.policies import save_policy
 
@@ -947,25 +969,90 @@ def ship_curve(run_dir: str | Path) -> Path:
     return dest
 
 
-def training_table(directory: str | Path | None = None) -> str:
-    """A markdown table of the shipped training curves: last and best validation per run, steps, hours, throughput."""
+def _read_curves(directory: str | Path | None) -> dict[str, list[dict[str, str]]]:
     root = Path(directory) if directory is not None else TRAINING_DIR
-    lines = [
-        "| run | epochs | env steps | hours | env steps/s | success@0.1 last (best) | success@0.05 last | drops last | standard success last (best) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    out = {}
     for path in sorted(root.glob("*.csv")):
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
-        if not rows:
-            continue
+        if rows:
+            out[path.stem] = rows
+    return out
+
+
+def hours_to_reach(rows: list[dict[str, str]], level: float) -> float | None:
+    """Wall-clock hours at the first validation whose success@0.1 is at least ``level`` (``None``: never)."""
+    for r in rows:
+        if float(r["success_01"]) >= level:
+            return float(r["wall_clock_s"]) / 3600.0
+    return None
+
+
+REACH_LEVELS = (0.25, 0.5, 0.75)
+
+
+def training_table(directory: str | Path | None = None) -> str:
+    """A markdown table of the shipped training curves: last and best validation per run, steps, hours, throughput,
+    and the wall-clock hours at which success@0.1 first reached each of :data:`REACH_LEVELS`."""
+    reach_head = " | ".join(f"h to {lv:g}" for lv in REACH_LEVELS)
+    lines = [
+        "| run | epochs | env steps | hours | env steps/s | success@0.1 last (best) | success@0.05 last | drops last "
+        f"| standard success last (best) | {reach_head} |",
+        "|---|---|---|---|---|---|---|---|---|" + "---|" * len(REACH_LEVELS),
+    ]
+    for stem, rows in _read_curves(directory).items():
         last = rows[-1]
         best = max(float(r["success_01"]) for r in rows)
         best_std = max(float(r["standard_success"]) for r in rows)
         rate = float(last["env_steps"]) / max(float(last["wall_clock_s"]), 1e-9)
+        reach = " | ".join("-" if (h := hours_to_reach(rows, lv)) is None else f"{h:.2f}" for lv in REACH_LEVELS)
         lines.append(
-            f"| {path.stem} | {last['epoch']} | {int(float(last['env_steps'])):,} | {float(last['wall_clock_s']) / 3600:.2f} "
+            f"| {stem} | {last['epoch']} | {int(float(last['env_steps'])):,} | {float(last['wall_clock_s']) / 3600:.2f} "
             f"| {rate:.0f} | {float(last['success_01']):.2f} ({best:.2f}) | {float(last['success_005']):.2f} "
-            f"| {last['drops']} | {float(last['standard_success']):.2f} ({best_std:.2f}) |"
+            f"| {last['drops']} | {float(last['standard_success']):.2f} ({best_std:.2f}) | {reach} |"
+        )
+    return "\n".join(lines)
+
+
+def seed_table(epoch: int, directory: str | Path | None = None) -> str:
+    """The spread over seeds at a common budget: curves whose names differ only in ``_seed<S>`` form one variant, and
+    each variant's runs that reached ``epoch`` are compared at their validation at that epoch.
+
+    Columns: seeds compared, success@0.1 at ``epoch`` (mean, min-max), the best success@0.1 up to ``epoch`` (mean,
+    min-max), standard success at ``epoch`` (mean), drops at ``epoch`` (sum) and wall-clock hours to get there (mean).
+    Runs shorter than ``epoch`` are named in the last column and left out of the numbers.
+    """
+    import re
+
+    groups: dict[str, dict[int, list[dict[str, str]]]] = {}
+    for stem, rows in _read_curves(directory).items():
+        m = re.fullmatch(r"(.+)_seed(\d+)(.*)", stem)
+        if m:
+            groups.setdefault(m.group(1) + m.group(3), {})[int(m.group(2))] = rows
+    lines = [
+        f"| variant | seeds at epoch {epoch} | success@0.1 at {epoch}, mean (min-max) | best up to {epoch}, mean "
+        f"(min-max) | standard at {epoch}, mean | drops at {epoch} | hours to {epoch}, mean | shorter runs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for variant, seeds in sorted(groups.items()):
+        at, upto, short = {}, {}, []
+        for seed, rows in sorted(seeds.items()):
+            row = next((r for r in rows if int(float(r["epoch"])) == epoch), None)
+            if row is None:
+                short.append(f"seed {seed} ({rows[-1]['epoch']})")
+                continue
+            at[seed] = row
+            upto[seed] = max(float(r["success_01"]) for r in rows if int(float(r["epoch"])) <= epoch)
+        if not at:
+            continue
+        s = np.array([float(r["success_01"]) for r in at.values()])
+        b = np.array(list(upto.values()))
+        std = np.mean([float(r["standard_success"]) for r in at.values()])
+        drops = sum(int(float(r["drops"])) for r in at.values())
+        hours = np.mean([float(r["wall_clock_s"]) / 3600.0 for r in at.values()])
+        lines.append(
+            f"| {variant} | {', '.join(map(str, at))} | {s.mean():.2f} ({s.min():.2f}-{s.max():.2f}) "
+            f"| {b.mean():.2f} ({b.min():.2f}-{b.max():.2f}) | {std:.2f} | {drops} | {hours:.2f} "
+            f"| {', '.join(short) or '-'} |"
         )
     return "\n".join(lines)

@@ -174,7 +174,25 @@ def test_cli_evaluate_standard_to_stdout(capsys) -> None:
     assert {"trials", "success_rate_0.1", "success_rate_0.05", "drops"} <= set(data)
 
 
+def test_rank_policies_orders_candidates_on_one_selection_set(authors, capsys) -> None:
+    rows = ev.rank_policies(["zero", authors], trials=3, progress=False)
+    assert [r["rank"] for r in rows] == [1, 2]
+    assert rows[0]["policy"] != "zero" and rows[-1]["policy"] == "zero"
+    assert rows[0]["success_rate_0.1"] >= rows[1]["success_rate_0.1"]
+    assert all(r["seed"] == ev.SELECTION_SEED and r["trials"] == 3 for r in rows)
+    same = ev.run_protocol(authors, "validation", trials=3, seed=ev.SELECTION_SEED, progress=False)
+    assert rows[0]["success_rate_0.1"] == same["success_rate_0.1"]  # the same trials as a plain evaluate
+    with pytest.raises(ValueError, match="validation or standard"):
+        ev.rank_policies(["zero"], protocol="step")
+    assert main(["evaluate", "--rank", "zero", AUTHORS, "--protocol", "standard", "--trials", "2",
+                 "--no-progress"]) == 0
+    ranking = json.loads(capsys.readouterr().out)["ranking"]
+    assert [r["policy"] for r in ranking][-1] == "zero" and ranking[0]["protocol"] == "standard"
+
+
 @pytest.mark.parametrize("argv, fragment", [
+    (["evaluate", "--rank", "zero", "/no/such/policy"], "unknown policy"),
+    (["evaluate", "--rank", "zero", "--protocol", "sinusoid"], "validation or standard"),
     (["evaluate", "--policy", AUTHORS, "--protocol", "bogus"], "unknown protocol"),
     (["evaluate", "--policy", "/no/such/policy.pt", "--protocol", "step"], "unknown policy"),
     (["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "0"], "--trials"),

@@ -291,6 +291,31 @@ def test_a_checkpoint_from_before_kept_buffers_counts_every_resume_as_lost(tmp_p
     assert state["stages"] == 4 and state["buffer_losses"] == 3
 
 
+def test_keep_top_keeps_the_best_validated_epochs_only(tmp_path):
+    from efold_lib.policies import load_policy
+    from efold_lib.train import TOP, _keep_top
+
+    cfg, venv, model = _model()
+    policy = export_policy(model, venv, cfg)
+    venv.close()
+    rows = []
+    for epoch, success in [(1, 0.2), (2, 0.6), (3, 0.4), (4, 0.6), (5, 0.1)]:
+        rows.append({"epoch": epoch, "success_01": success, "success_005": 0.0, "drops": 0})
+        _keep_top(tmp_path / TOP, policy, {"epoch": epoch, "note": "x"}, rows, k=2)
+    kept = sorted(d.name for d in (tmp_path / TOP).iterdir())
+    assert kept == ["epoch_0002", "epoch_0004"]  # the two 0.6 epochs; 0.2 and 0.4 were kept, then pushed out
+    assert load_policy(tmp_path / TOP / "epoch_0004").metadata["metadata"]["epoch"] == 4
+
+
+def test_a_run_keeps_its_top_epochs(tmp_path):
+    from efold_lib.train import TOP
+
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "reward": "sparse", "keep_top": 1})
+    train(cfg, tmp_path, progress=False)
+    assert len(list((tmp_path / TOP).glob("epoch_*"))) == 1
+    assert TrainConfig.from_json({"reward": "sparse"}).keep_top == 5  # runs from before the field keep 5 from now on
+
+
 def test_resume_refuses_a_different_run(tmp_path):
     train(TrainConfig(**{**TINY, "epochs": 1, "cycles_per_epoch": 1, "reward": "sparse"}), tmp_path, progress=False)
     with pytest.raises(ValueError, match="holds a run"):
@@ -326,7 +351,31 @@ def test_training_table_reads_the_curves(tmp_path):
     _write_progress(tmp_path / "ddpg_dense_seed7.csv", rows)
     table = training_table(tmp_path).splitlines()
     assert len(table) == 3 and set(PROGRESS_FIELDS) >= {"epoch", "env_steps"}
-    assert table[2] == "| ddpg_dense_seed7 | 2 | 20,000 | 2.00 | 3 | 0.10 (0.20) | 0.05 | 1 | 0.40 (0.40) |"
+    assert table[2] == "| ddpg_dense_seed7 | 2 | 20,000 | 2.00 | 3 | 0.10 (0.20) | 0.05 | 1 | 0.40 (0.40) | - | - | - |"
+    _write_progress(tmp_path / "ddpg_dense_seed7.csv", rows + [dict(rows[1], epoch=3, wall_clock_s=9000.0,
+                                                                      success_01=0.6)])
+    assert training_table(tmp_path).splitlines()[2].endswith("| 2.50 | 2.50 | - |")  # first reached 0.25 and 0.5 at 2.5 h
+
+
+def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
+    from efold_lib.train import _write_progress, seed_table
+
+    def curve(name, successes, drops=0):
+        _write_progress(tmp_path / f"{name}.csv", [
+            {"epoch": 2 * (i + 1), "env_steps": 20000 * (i + 1), "wall_clock_s": 1800.0 * (i + 1), "success_01": s,
+             "success_005": 0.0, "drops": drops, "standard_success": s / 2} for i, s in enumerate(successes)])
+
+    curve("ddpg_sparse_seed0", [0.1, 0.5, 0.4, 0.9])  # longer: only its epoch-4 row counts
+    curve("ddpg_sparse_seed1", [0.3, 0.2], drops=2)
+    curve("ddpg_sparse_seed2", [0.2])  # too short for epoch 4
+    curve("ddpg_dense_seed0_recipe_clip", [0.0, 0.1])
+    curve("tqc_dense_seed3", [0.05])
+    lines = seed_table(4, tmp_path).splitlines()
+    rows = {line.split(" | ")[0][2:]: line for line in lines[2:]}
+    assert set(rows) == {"ddpg_sparse", "ddpg_dense_recipe_clip"}  # tqc never reached epoch 4
+    assert rows["ddpg_sparse"] == ("| ddpg_sparse | 0, 1 | 0.35 (0.20-0.50) | 0.40 (0.30-0.50) | 0.17 | 2 | 1.00 "
+                                   "| seed 2 (2) |")
+    assert rows["ddpg_dense_recipe_clip"].startswith("| ddpg_dense_recipe_clip | 0 | 0.10 (0.10-0.10) |")
 
 
 # ---------------------------------------------------------------------------- scaling out
