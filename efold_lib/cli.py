@@ -69,6 +69,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-every", type=_positive_int, default=1, help="validate every N epochs (default 1, as the paper)")
     p.add_argument("--val-trials", type=_positive_int, default=None, help="validation trials (default 50)")
     p.add_argument("--learning-starts", type=_nonneg_int, default=None)
+    p.add_argument("--learning-rate", type=positive_float, default=None,
+                   help="Adam learning rate of actor and critic (default 1e-3, the recipe); a resume may lower it")
+    p.add_argument("--keep-top", type=_nonneg_int, default=None,
+                   help="keep the policies of this many best-validated epochs in top/ (default 5; 0: none)")
     p.add_argument("--goals", choices=["human", "upstream"], default="human",
                    help="training goals: human-like moving goals (the paper, default) or upstream's one held goal")
     p.add_argument("--threads", type=_positive_int, default=1)
@@ -103,6 +107,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 cfg.val_trials = cfg.val_standard_episodes = args.val_trials
             if args.learning_starts is not None:
                 cfg.learning_starts = args.learning_starts
+            if args.learning_rate is not None:
+                cfg.learning_rate = args.learning_rate
+            if args.keep_top is not None:
+                cfg.keep_top = args.keep_top
             try:
                 cfg.validate()
             except ValueError as exc:

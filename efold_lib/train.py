@@ -66,6 +66,9 @@ PROGRESS = "progress.csv"
 TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 REPLAY = "replay_buffer.npz"
 TOP = "top"
+STOP = "STOP"
+"""A file of this name in a run folder ends the stage cleanly after the current epoch (checkpoint and replay buffer
+written, as when ``max_minutes`` runs out): ``touch runs/<run>/STOP``."""
 """The replay buffer at the end of a stage (plain NumPy arrays, loaded with ``allow_pickle=False``); never shipped."""
 PROGRESS_FIELDS = [
     "epoch",
@@ -721,7 +724,8 @@ def _write_progress(path: Path, rows: list[dict[str, Any]]) -> None:
 def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minutes: float | None = None) -> RunResult:
     """Train (or resume) one run in ``out_dir``; see the module docstring.
 
-    ``max_minutes`` stops cleanly after the epoch that crosses that wall-clock budget (for staged runs).
+    ``max_minutes`` stops cleanly after the epoch that crosses that wall-clock budget (for staged runs); so does a
+    :data:`STOP` file in ``out_dir``, which is removed when it is obeyed.
     """
     cfg.validate()
     th.set_num_threads(max(1, int(cfg.threads)))
@@ -803,6 +807,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
                 bar.update(1)
             if max_minutes is not None and time.time() - stage_start > 60.0 * max_minutes:
                 print(f"stopping after epoch {state['epoch']}: the {max_minutes} min budget of this stage is spent")
+                break
+            if (run_dir / STOP).exists():
+                (run_dir / STOP).unlink()
+                print(f"stopping after epoch {state['epoch']}: {run_dir / STOP} asked for it")
                 break
         if cfg.keep_buffer and state["epoch"] < cfg.epochs:  # a later stage goes on from this buffer
             save_replay_buffer(run_dir, model, state["env_steps"])

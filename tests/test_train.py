@@ -268,6 +268,35 @@ def test_a_staged_run_keeps_its_replay_buffer(tmp_path, capsys):
     assert "restored at 1 and lost at 1" in side["metadata"]["replay_buffer_note"]
 
 
+def test_a_stop_file_ends_the_stage_cleanly(tmp_path, capsys):
+    from efold_lib.train import REPLAY, STOP, read_checkpoint
+
+    cfg = TrainConfig(**{**TINY, "epochs": 3, "reward": "sparse", "eval_every": 3})
+    tmp_path.mkdir(exist_ok=True)
+    (tmp_path / STOP).touch()
+    first = train(cfg, tmp_path, progress=False)
+    assert first.epochs == 1 and (tmp_path / REPLAY).exists() and not (tmp_path / STOP).exists()
+    assert "asked for it" in capsys.readouterr().out
+    # the next stage runs to the end (the file was used up), here with a lower learning rate, which the optimisers take
+    cfg.learning_rate = 3e-4
+    assert train(cfg, tmp_path, progress=False).epochs == 3
+    assert "learning_rate 0.001 -> 0.0003" in capsys.readouterr().out
+    opts = read_checkpoint(tmp_path / CHECKPOINT)["optimizers"]
+    assert [o["param_groups"][0]["lr"] for o in opts.values()] == [3e-4, 3e-4]
+
+
+def test_cli_train_passes_the_learning_rate_and_keep_top(tmp_path, monkeypatch):
+    import efold_lib.train as tr
+    from efold_lib.cli import main
+
+    seen = []
+    monkeypatch.setattr(tr, "sweep", lambda configs, *a, **k: seen.extend(configs) or [])
+    assert main(["train", "--reward", "sparse", "--seed", "0", "1", "--out", str(tmp_path), "--learning-rate",
+                 "3e-4", "--keep-top", "0", "--no-progress"]) == 0
+    assert [(c.seed, c.learning_rate, c.keep_top) for c in seen] == [(0, 3e-4, 0), (1, 3e-4, 0)]
+    assert main(["train", "--out", str(tmp_path), "--learning-rate", "-1"]) == 2
+
+
 def test_a_checkpoint_from_before_kept_buffers_counts_every_resume_as_lost(tmp_path):
     import os
 
