@@ -918,12 +918,17 @@ def _buffer_note(state: dict[str, Any]) -> str:
 
 def _keep_top(top_dir: Path, policy: Any, meta: dict[str, Any], rows: list[dict[str, Any]], k: int) -> None:
     """Save this epoch's policy under ``top_dir/epoch_NNNN`` and keep only the ``k`` best-validated epochs there
-    (ranked by success@0.1, then success@0.05, then fewer drops; a tie keeps the later epoch)."""
+    (ranked by success@0.1, then success@0.05, then fewer drops; a tie keeps the later epoch).
+
+    Only epochs whose policy is in ``top_dir`` compete with this one: the rows of a run from before ``keep_top``
+    (or of the run a fork was copied from) have no policy to keep and do not crowd new epochs out."""
     def key(r: dict[str, Any]) -> tuple[float, float, float, int]:
         return float(r["success_01"]), float(r["success_005"]), -float(r["drops"]), int(float(r["epoch"]))
 
-    keep = {int(float(r["epoch"])) for r in sorted(rows, key=key, reverse=True)[:k]}
     epoch = int(meta["epoch"])
+    present = {int(d.name.split("_")[1]) for d in top_dir.glob("epoch_*") if d.is_dir()} if top_dir.exists() else set()
+    competing = [r for r in rows if int(float(r["epoch"])) in present | {epoch}]
+    keep = {int(float(r["epoch"])) for r in sorted(competing, key=key, reverse=True)[:k]}
     if epoch in keep:
         _save_policy_dir(policy, top_dir / f"epoch_{epoch:04d}", meta)
     for old in top_dir.glob("epoch_*") if top_dir.exists() else ():
@@ -960,10 +965,14 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
 def curve_name(cfg: dict[str, Any]) -> str:
     """The name of a run's curve in ``data/training/``: ``<algo>_<reward>_seed<S>``, plus ``_upstream_goals`` when it
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
-    recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree)."""
+    recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
+    ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
+    lr = float(cfg.get("learning_rate", TrainConfig.learning_rate))
+    if lr != TrainConfig.learning_rate:
+        tail += f"_lr{lr:.0e}"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

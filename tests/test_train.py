@@ -160,6 +160,7 @@ def test_curve_names_tell_the_variants_apart():
     assert name(reward="sparse", target_clip="reward_range") == name(reward="sparse")  # the same clip for sparse
     old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
+    assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
 
 
 def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
@@ -333,6 +334,12 @@ def test_keep_top_keeps_the_best_validated_epochs_only(tmp_path):
         _keep_top(tmp_path / TOP, policy, {"epoch": epoch, "note": "x"}, rows, k=2)
     kept = sorted(d.name for d in (tmp_path / TOP).iterdir())
     assert kept == ["epoch_0002", "epoch_0004"]  # the two 0.6 epochs; 0.2 and 0.4 were kept, then pushed out
+    # rows of epochs without a kept policy (a run from before keep_top, a fork's parent) do not crowd new ones out
+    fresh = tmp_path / "fork"
+    old_rows = [{"epoch": e, "success_01": 0.9, "success_005": 0.5, "drops": 0} for e in (1, 2, 3)]
+    _keep_top(fresh, policy, {"epoch": 4}, old_rows + [{"epoch": 4, "success_01": 0.3, "success_005": 0.1,
+                                                        "drops": 1}], k=2)
+    assert [d.name for d in fresh.iterdir()] == ["epoch_0004"]
     assert load_policy(tmp_path / TOP / "epoch_0004").metadata["metadata"]["epoch"] == 4
 
 
