@@ -38,6 +38,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -956,9 +957,7 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
     if dest.exists():
         shutil.rmtree(dest)
     os.replace(tmp, dest)
-    TRAINING_DIR.mkdir(parents=True, exist_ok=True)
-    cfg = json.loads((run_dir / "config.json").read_text())
-    shutil.copy(run_dir / PROGRESS, TRAINING_DIR / f"{curve_name(cfg)}.csv")
+    ship_curve(run_dir)
     return dest
 
 
@@ -1039,8 +1038,6 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
     min-max), standard success at ``epoch`` (mean), drops at ``epoch`` (sum) and wall-clock hours to get there (mean).
     Runs shorter than ``epoch`` are named in the last column and left out of the numbers.
     """
-    import re
-
     groups: dict[str, dict[int, list[dict[str, str]]]] = {}
     for stem, rows in _read_curves(directory).items():
         m = re.fullmatch(r"(.+)_seed(\d+)(.*)", stem)

@@ -474,3 +474,19 @@ def test_numpy_rollout_actor_gives_the_torch_actions():
         np.testing.assert_allclose(model.predict(obs)[0], DDPG.predict(model, obs)[0], atol=1e-5)
     finally:
         venv.close()
+
+
+def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
+    import efold_lib.train as tr
+    from efold_lib.policies import load_policy
+
+    monkeypatch.setattr(tr, "POLICIES_DIR", tmp_path / "policies")
+    monkeypatch.setattr(tr, "TRAINING_DIR", tmp_path / "training")
+    (tmp_path / "policies").mkdir()
+    run = tmp_path / "run"
+    train(TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse"}), run, progress=False)
+    dest = tr.ship(run, "mine")
+    assert dest == tmp_path / "policies" / "mine" and load_policy(dest).metadata["metadata"]["epoch"] == 1
+    assert (tmp_path / "training" / "ddpg_sparse_seed0.csv").read_text() == (run / "progress.csv").read_text()
+    with pytest.raises(FileNotFoundError):
+        tr.ship(run, "other", which="top/epoch_9999")
