@@ -927,14 +927,14 @@ def _keep_top(top_dir: Path, policy: Any, meta: dict[str, Any], rows: list[dict[
         return float(r["success_01"]), float(r["success_005"]), -float(r["drops"]), int(float(r["epoch"]))
 
     epoch = int(meta["epoch"])
-    present = {int(d.name.split("_")[1]) for d in top_dir.glob("epoch_*") if d.is_dir()} if top_dir.exists() else set()
-    competing = [r for r in rows if int(float(r["epoch"])) in present | {epoch}]
+    present = {int(d.name.split("_")[1]): d for d in top_dir.glob("epoch_*") if d.is_dir()}  # none if no top_dir
+    competing = [r for r in rows if int(float(r["epoch"])) in present.keys() | {epoch}]
     keep = {int(float(r["epoch"])) for r in sorted(competing, key=key, reverse=True)[:k]}
     if epoch in keep:
         _save_policy_dir(policy, top_dir / f"epoch_{epoch:04d}", meta)
-    for old in top_dir.glob("epoch_*") if top_dir.exists() else ():
-        if old.is_dir() and int(old.name.split("_")[1]) not in keep:
-            shutil.rmtree(old)
+    for e, d in present.items():
+        if e not in keep:
+            shutil.rmtree(d)
 
 
 def _save_policy_dir(policy: Any, directory: Path, meta: dict[str, Any]) -> None:
