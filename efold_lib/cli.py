@@ -71,6 +71,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--learning-starts", type=_nonneg_int, default=None)
     p.add_argument("--learning-rate", type=positive_float, default=None,
                    help="Adam learning rate of actor and critic (default 1e-3, the recipe); a resume may lower it")
+    p.add_argument("--batch-size", type=_positive_int, default=None,
+                   help="minibatch of each gradient step (default 256, the recipe; upstream's MPI workers average "
+                        "their gradients, so N workers act like a batch of 256*N); a resume may change it")
     p.add_argument("--keep-top", type=_nonneg_int, default=None,
                    help="keep the policies of this many best-validated epochs in top/ (default 5; 0: none)")
     p.add_argument("--goals", choices=["human", "upstream"], default="human",
@@ -109,6 +112,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 cfg.learning_starts = args.learning_starts
             if args.learning_rate is not None:
                 cfg.learning_rate = args.learning_rate
+            if args.batch_size is not None:
+                cfg.batch_size = args.batch_size
             if args.keep_top is not None:
                 cfg.keep_top = args.keep_top
             try:

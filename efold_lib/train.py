@@ -965,13 +965,17 @@ def curve_name(cfg: dict[str, Any]) -> str:
     """The name of a run's curve in ``data/training/``: ``<algo>_<reward>_seed<S>``, plus ``_upstream_goals`` when it
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
-    ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4)."""
+    ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
+    ``_bs<N>`` when the minibatch is not the recipe's 256."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
     lr = float(cfg.get("learning_rate", TrainConfig.learning_rate))
     if lr != TrainConfig.learning_rate:
         tail += f"_lr{lr:.0e}"
+    batch = int(cfg.get("batch_size", TrainConfig.batch_size))
+    if batch != TrainConfig.batch_size:
+        tail += f"_bs{batch}"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

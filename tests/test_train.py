@@ -161,6 +161,7 @@ def test_curve_names_tell_the_variants_apart():
     old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
+    assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
 
 
 def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
@@ -286,16 +287,17 @@ def test_a_stop_file_ends_the_stage_cleanly(tmp_path, capsys):
     assert [o["param_groups"][0]["lr"] for o in opts.values()] == [3e-4, 3e-4]
 
 
-def test_cli_train_passes_the_learning_rate_and_keep_top(tmp_path, monkeypatch):
+def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeypatch):
     import efold_lib.train as tr
     from efold_lib.cli import main
 
     seen = []
     monkeypatch.setattr(tr, "sweep", lambda configs, *a, **k: seen.extend(configs) or [])
     assert main(["train", "--reward", "sparse", "--seed", "0", "1", "--out", str(tmp_path), "--learning-rate",
-                 "3e-4", "--keep-top", "0", "--no-progress"]) == 0
-    assert [(c.seed, c.learning_rate, c.keep_top) for c in seen] == [(0, 3e-4, 0), (1, 3e-4, 0)]
+                 "3e-4", "--keep-top", "0", "--batch-size", "1024", "--no-progress"]) == 0
+    assert [(c.seed, c.learning_rate, c.keep_top, c.batch_size) for c in seen] == [(0, 3e-4, 0, 1024), (1, 3e-4, 0, 1024)]
     assert main(["train", "--out", str(tmp_path), "--learning-rate", "-1"]) == 2
+    assert main(["train", "--out", str(tmp_path), "--batch-size", "0"]) == 2
 
 
 def test_a_checkpoint_from_before_kept_buffers_counts_every_resume_as_lost(tmp_path):
