@@ -1040,7 +1040,9 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
 
     Columns: seeds compared, success@0.1 at ``epoch`` (mean, min-max), the best success@0.1 up to ``epoch`` (mean,
     min-max), standard success at ``epoch`` (mean), drops at ``epoch`` (sum) and wall-clock hours to get there (mean).
-    Runs shorter than ``epoch`` are named in the last column and left out of the numbers.
+    Runs shorter than ``epoch`` are named in the last column and left out of the numbers; so is a fork whose row at
+    ``epoch`` is its parent's (a fork's curve starts with the rows it inherited), which is counted once, under the
+    first variant in name order that holds it.
     """
     groups: dict[str, dict[int, list[dict[str, str]]]] = {}
     for stem, rows in _read_curves(directory).items():
@@ -1049,9 +1051,10 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
             groups.setdefault(m.group(1) + m.group(3), {})[int(m.group(2))] = rows
     lines = [
         f"| variant | seeds at epoch {epoch} | success@0.1 at {epoch}, mean (min-max) | best up to {epoch}, mean "
-        f"(min-max) | standard at {epoch}, mean | drops at {epoch} | hours to {epoch}, mean | shorter runs |",
+        f"(min-max) | standard at {epoch}, mean | drops at {epoch} | hours to {epoch}, mean | left out |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    owner: dict[tuple[str, ...], str] = {}  # a row at ``epoch`` -> the first variant that reported it
     for variant, seeds in sorted(groups.items()):
         at, upto, short = {}, {}, []
         for seed, rows in sorted(seeds.items()):
@@ -1059,6 +1062,11 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
             if row is None:
                 short.append(f"seed {seed} ({rows[-1]['epoch']})")
                 continue
+            key = tuple(row.get(k, "") for k in ("env_steps", "wall_clock_s", "success_01", "success_005", "drops"))
+            if key in owner:
+                short.append(f"seed {seed} (a fork: its row is {owner[key]}'s)")
+                continue
+            owner[key] = variant
             at[seed] = row
             upto[seed] = max(float(r["success_01"]) for r in rows if int(float(r["epoch"])) <= epoch)
         if not at:

@@ -408,9 +408,12 @@ def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
     curve("ddpg_sparse_seed2", [0.2])  # too short for epoch 4
     curve("ddpg_dense_seed0_recipe_clip", [0.0, 0.1])
     curve("tqc_dense_seed3", [0.05])
+    curve("ddpg_sparse_seed0_lr3e-04", [0.1, 0.5, 0.3])  # forked at epoch 4: its row there is the parent's
+    curve("ddpg_sparse_seed0_upstream_goals", [0.1, 0.6])  # forked at epoch 2: its own row at epoch 4
     lines = seed_table(4, tmp_path).splitlines()
     rows = {line.split(" | ")[0][2:]: line for line in lines[2:]}
-    assert set(rows) == {"ddpg_sparse", "ddpg_dense_recipe_clip"}  # tqc never reached epoch 4
+    assert set(rows) == {"ddpg_sparse", "ddpg_dense_recipe_clip", "ddpg_sparse_upstream_goals"}  # tqc: too short
+    assert rows["ddpg_sparse_upstream_goals"].startswith("| ddpg_sparse_upstream_goals | 0 | 0.60 (0.60-0.60) |")
     assert rows["ddpg_sparse"] == ("| ddpg_sparse | 0, 1 | 0.35 (0.20-0.50) | 0.40 (0.30-0.50) | 0.17 | 2 | 1.00 "
                                    "| seed 2 (2) |")
     assert rows["ddpg_dense_recipe_clip"].startswith("| ddpg_dense_recipe_clip | 0 | 0.10 (0.10-0.10) |")
