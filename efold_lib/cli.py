@@ -146,7 +146,43 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_train]
+def _add_average(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("average", help="average the weights of several policies of one run (SWA) into a new policy")
+    p.add_argument("policies", nargs="+", metavar="POLICY", help="policy directories or names, oldest first")
+    p.add_argument("--out", type=Path, required=True, help="directory to write policy.safetensors + policy.json to")
+    p.set_defaults(func=_cmd_average)
+
+
+def _cmd_average(args: argparse.Namespace) -> int:
+    from efold_lib.policies import PolicyLoadError, average_policies, load_policy, save_policy
+
+    loaded = []
+    for name in args.policies:
+        try:
+            loaded.append(load_policy(name))
+        except PolicyLoadError as exc:
+            raise CliError(str(exc)) from None
+    try:
+        avg = average_policies(loaded, name=args.out.name)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    sources = []
+    for name, pol in zip(args.policies, loaded):
+        sidecar = getattr(pol, "metadata", {}) or {}
+        meta = sidecar.get("metadata") or {}
+        sources.append({"policy": str(name), "epoch": meta.get("epoch"), "sha256": sidecar.get("sha256")})
+    last = dict((getattr(loaded[-1], "metadata", {}) or {}).get("metadata") or {})
+    last.pop("validation", None)  # measured for the last source, not for the average
+    meta = {**last, "name": args.out.name, "averaged_from": sources,
+            "averaging": "uniform weight average (SWA); first layer in raw-input coordinates, the last source's "
+                         "normaliser"}
+    save_policy(avg, args.out, meta)
+    sha = json.loads((args.out / "policy.json").read_text())["sha256"]
+    print(json.dumps({"out": str(args.out), "averaged": len(loaded), "sha256": sha}, indent=2))
+    return 0
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_train, _add_average]
 
 COMMAND_MODULES = ("efold_lib.evaluate", "efold_lib.sensors", "efold_lib.teleop", "efold_lib.pong", "efold_lib.bench")
 """Modules that add their own subcommands through ``add_cli_commands(subparsers)`` (skipped when absent)."""

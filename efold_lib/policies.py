@@ -64,6 +64,7 @@ __all__ = [
     "RandomPolicy",
     "ZeroPolicy",
     "available_policies",
+    "average_policies",
     "file_sha256",
     "load_legacy_checkpoint",
     "load_policy",
@@ -488,6 +489,49 @@ class RandomPolicy:
 
 
 # --------------------------------------------------------------------------- safetensors + sidecar
+
+
+def average_policies(policies: Sequence[NormalizedMLPPolicy], name: str | None = None) -> NormalizedMLPPolicy:
+    """The uniform average of several policies of one training run: stochastic weight averaging (SWA) of the
+    exported actors, e.g. of the epochs a plateaued run visits (Izmailov et al., 2018, average the weights of SGD's
+    late iterates; with a constant learning rate they orbit a wide optimum whose centre often generalises better).
+
+    The first layer sees normalised inputs, ``W (x - m) / s + b``, and each epoch has its own ``m``, ``s``; so that
+    layer is averaged in raw-input coordinates (``W / s`` and ``b - W m / s``, exact up to the input clips) and then
+    expressed in the normaliser of the *last* policy given, which the result keeps. The other layers are averaged
+    as they are. Averaging only makes sense within one run (one basin of the loss): averaging independent runs gives
+    a useless network, and this function cannot tell them apart, so measure the result (``evaluate --rank``).
+
+    Raises:
+        ValueError: no policies, or policies with different architectures, input keys or clips.
+    """
+    policies = list(policies)
+    if not policies:
+        raise ValueError("average_policies needs at least one policy")
+    for p in policies:
+        if not isinstance(p, NormalizedMLPPolicy):
+            raise ValueError(f"only MLP policies can be averaged, got {type(p).__name__}")
+    ref = policies[-1]
+    for p in policies:
+        if (p.architecture(), p.clip_obs, p.clip_range) != (ref.architecture(), ref.clip_obs, ref.clip_range):
+            raise ValueError(f"cannot average {p!r} with {ref!r}: the architectures or clips differ")
+    first = ref.actor.layer_names[0]
+    sums: dict[str, np.ndarray] = {}
+    for p in policies:
+        sd = {k: v.detach().cpu().double().numpy() for k, v in p.actor.state_dict().items()}
+        w, b = sd[f"{first}.weight"], sd[f"{first}.bias"]
+        sd[f"{first}.weight"] = w / p._in_std  # raw-input coordinates
+        sd[f"{first}.bias"] = b - (w / p._in_std) @ p._in_mean
+        for k, v in sd.items():
+            sums[k] = sums.get(k, 0.0) + v / len(policies)
+    w_raw = sums[f"{first}.weight"]
+    sums[f"{first}.weight"] = w_raw * ref._in_std  # back into the reference normaliser
+    sums[f"{first}.bias"] = sums[f"{first}.bias"] + w_raw @ ref._in_mean
+    actor = MLPActor(ref.actor.input_dim, ref.actor.action_dim, ref.hidden)
+    actor.load_state_dict({k: torch.from_numpy(v.astype(np.float32)) for k, v in sums.items()}, strict=True)
+    return NormalizedMLPPolicy(actor, ref.o_mean, ref.o_std, ref.g_mean, ref.g_std, clip_obs=ref.clip_obs,
+                               clip_range=ref.clip_range, input_keys=ref.input_keys, backend=ref.backend,
+                               name=name or f"average of {len(policies)}")
 
 
 def save_policy_files(

@@ -411,3 +411,91 @@ def test_authors_actor_solves_rotate_z(authors: NormalizedMLPPolicy) -> None:
     print(f"\nefold-authors success on 20 seeded {ENV_ID} episodes: {rate:.2f} "
           f"({time.perf_counter() - start:.1f} s)")
     assert rate >= 0.7
+
+
+# ------------------------------------------------------------------ weight averaging (SWA)
+
+
+def _renormalised(policy: NormalizedMLPPolicy, o_mean: np.ndarray, o_std: np.ndarray) -> NormalizedMLPPolicy:
+    """The same function of the raw input as ``policy``, behind other observation statistics."""
+    import copy
+
+    actor = copy.deepcopy(policy.actor)
+    new = NormalizedMLPPolicy(actor, o_mean, o_std, policy.g_mean, policy.g_std, clip_obs=np.inf, clip_range=np.inf)
+    with torch.no_grad():
+        w, b = policy.actor.fc1.weight.double(), policy.actor.fc1.bias.double()
+        raw_w = w / torch.from_numpy(policy._in_std)
+        raw_b = b - raw_w @ torch.from_numpy(policy._in_mean)
+        actor.fc1.weight.copy_(raw_w * torch.from_numpy(new._in_std))
+        actor.fc1.bias.copy_(raw_b + raw_w @ torch.from_numpy(new._in_mean))
+    return new
+
+
+def test_average_of_one_policy_is_that_policy(small_policy: NormalizedMLPPolicy) -> None:
+    from efold_lib.policies import average_policies
+
+    avg = average_policies([small_policy, small_policy])
+    obs = random_obs(np.random.default_rng(3), 32, policy=small_policy)
+    np.testing.assert_allclose(avg.act(obs), small_policy.act(obs), atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(avg.o_mean, small_policy.o_mean)
+
+
+def test_average_takes_the_mean_of_the_weights(small_policy: NormalizedMLPPolicy) -> None:
+    import copy
+
+    from efold_lib.policies import average_policies
+
+    other = copy.deepcopy(small_policy)
+    with torch.no_grad():
+        for p in other.actor.parameters():
+            p.add_(1.0)
+    avg = average_policies([small_policy, other])
+    for key, value in avg.actor.state_dict().items():
+        expected = (small_policy.actor.state_dict()[key] + other.actor.state_dict()[key]) / 2
+        torch.testing.assert_close(value, expected, atol=1e-5, rtol=1e-5)
+    assert not np.allclose(avg.act(random_obs(np.random.default_rng(4), 8)), small_policy.act(random_obs(np.random.default_rng(4), 8)))
+
+
+def test_average_handles_each_policys_own_normaliser(small_policy: NormalizedMLPPolicy) -> None:
+    from efold_lib.policies import average_policies
+
+    base = _renormalised(small_policy, small_policy.o_mean, small_policy.o_std)  # no clips, same statistics
+    rng = np.random.default_rng(5)
+    shifted = _renormalised(base, base.o_mean + rng.normal(0, 1, 61), base.o_std * rng.uniform(0.5, 2, 61))
+    obs = random_obs(np.random.default_rng(6), 32, policy=base)
+    np.testing.assert_allclose(shifted.act(obs), base.act(obs), atol=1e-4, rtol=0)  # one function, two normalisers
+    avg = average_policies([base, shifted])  # naive averaging of fc1 would give another function
+    np.testing.assert_allclose(avg.act(obs), base.act(obs), atol=1e-4, rtol=0)
+    np.testing.assert_array_equal(avg.o_std, shifted.o_std)  # the last policy's normaliser
+
+
+def test_average_refuses_mismatched_policies(small_policy: NormalizedMLPPolicy) -> None:
+    from efold_lib.policies import ZeroPolicy, average_policies
+
+    wider = NormalizedMLPPolicy(MLPActor(68, 20, hidden=(32, 32)), small_policy.o_mean, small_policy.o_std,
+                                small_policy.g_mean, small_policy.g_std)
+    with pytest.raises(ValueError, match="architectures or clips differ"):
+        average_policies([small_policy, wider])
+    with pytest.raises(ValueError, match="at least one"):
+        average_policies([])
+    with pytest.raises(ValueError, match="only MLP policies"):
+        average_policies([small_policy, ZeroPolicy()])
+
+
+def test_cli_average_writes_a_verified_policy(small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path, capsys) -> None:
+    import json
+
+    from efold_lib.cli import main
+
+    save_policy(small_policy, tmp_path / "a", {"epoch": 3, "validation": {"success_01": 0.5}})
+    save_policy(small_policy, tmp_path / "b", {"epoch": 5, "validation": {"success_01": 0.6}})
+    assert main(["average", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "avg")]) == 0
+    avg = load_policy(tmp_path / "avg")  # the SHA-256 is checked on load
+    meta = avg.metadata["metadata"]
+    assert [s["epoch"] for s in meta["averaged_from"]] == [3, 5] and "validation" not in meta and meta["epoch"] == 5
+    obs = random_obs(np.random.default_rng(7), 4, policy=small_policy)
+    np.testing.assert_allclose(avg.act(obs), small_policy.act(obs), atol=1e-5, rtol=0)
+    capsys.readouterr()
+    assert main(["average", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not" in err and not (tmp_path / "x").exists()
