@@ -492,6 +492,7 @@ def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
     train(TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse"}), run, progress=False)
     dest = tr.ship(run, "mine")
     assert dest == tmp_path / "policies" / "mine" and load_policy(dest).metadata["metadata"]["epoch"] == 1
-    assert (tmp_path / "training" / "ddpg_sparse_seed0.csv").read_text() == (run / "progress.csv").read_text()
+    curve = tmp_path / "training" / f"ddpg_sparse_seed0_bs{TINY['batch_size']}.csv"  # TINY's batch is not the recipe's
+    assert curve.read_text() == (run / "progress.csv").read_text()
     with pytest.raises(FileNotFoundError):
         tr.ship(run, "other", which="top/epoch_9999")
