@@ -154,7 +154,8 @@ def _add_average(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_average(args: argparse.Namespace) -> int:
-    from efold_lib.policies import PolicyLoadError, average_policies, load_policy, save_policy
+    from efold_lib.policies import (SAFETENSORS_NAME, PolicyLoadError, average_policies, file_sha256, load_policy,
+                                    save_policy)
 
     loaded = []
     for name in args.policies:
@@ -177,7 +178,7 @@ def _cmd_average(args: argparse.Namespace) -> int:
             "averaging": "uniform weight average (SWA); first layer in raw-input coordinates, the last source's "
                          "normaliser"}
     save_policy(avg, args.out, meta)
-    sha = json.loads((args.out / "policy.json").read_text())["sha256"]
+    sha = file_sha256(args.out / SAFETENSORS_NAME)
     print(json.dumps({"out": str(args.out), "averaged": len(loaded), "sha256": sha}, indent=2))
     return 0
 

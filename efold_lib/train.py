@@ -1034,6 +1034,36 @@ def training_table(directory: str | Path | None = None) -> str:
     return "\n".join(lines)
 
 
+def window_table(first: int, last: int, runs: list[str] | None = None, directory: str | Path | None = None) -> str:
+    """Curves compared over one window of epochs ``first..last`` (both included): the validations in it, their mean
+    success@0.1 (min-max) and success@0.05, the drops summed over them, and the wall-clock seconds per epoch between
+    the window's first and last validation. The use: a fork against its control over the same epochs. ``runs``
+    names the curves (file stems in ``data/training/``; default: all that have a validation in the window)."""
+    curves = _read_curves(directory)
+    lines = [
+        f"| run | validations in epochs {first}-{last} | success@0.1 mean (min-max) | success@0.05 mean | drops | "
+        "s per epoch |",
+        "|---|---|---|---|---|---|",
+    ]
+    for stem in runs if runs is not None else sorted(curves):
+        if stem not in curves:
+            raise KeyError(f"no training curve {stem!r}")
+        rows = [r for r in curves[stem] if first <= int(float(r["epoch"])) <= last]
+        if not rows:
+            if runs is not None:
+                raise ValueError(f"{stem} has no validation in epochs {first}-{last}")
+            continue
+        s = np.array([float(r["success_01"]) for r in rows])
+        s5 = np.mean([float(r["success_005"]) for r in rows])
+        drops = sum(int(float(r["drops"])) for r in rows)
+        e0, e1 = int(float(rows[0]["epoch"])), int(float(rows[-1]["epoch"]))
+        per_epoch = ((float(rows[-1]["wall_clock_s"]) - float(rows[0]["wall_clock_s"])) / (e1 - e0)
+                     if e1 > e0 else math.nan)
+        lines.append(f"| {stem} | {len(rows)} | {s.mean():.2f} ({s.min():.2f}-{s.max():.2f}) | {s5:.2f} | {drops} "
+                     f"| {per_epoch:.0f} |")
+    return "\n".join(lines)
+
+
 def seed_table(epoch: int, directory: str | Path | None = None) -> str:
     """The spread over seeds at a common budget: curves whose names differ only in ``_seed<S>`` form one variant, and
     each variant's runs that reached ``epoch`` are compared at their validation at that epoch.

@@ -419,6 +419,27 @@ def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
     assert rows["ddpg_dense_recipe_clip"].startswith("| ddpg_dense_recipe_clip | 0 | 0.10 (0.10-0.10) |")
 
 
+def test_window_table_compares_runs_over_the_same_epochs(tmp_path):
+    from efold_lib.train import _write_progress, window_table
+
+    def curve(name, successes, drops, seconds_per_epoch):
+        _write_progress(tmp_path / f"{name}.csv", [
+            {"epoch": 2 * (i + 1), "env_steps": 20000 * (i + 1), "wall_clock_s": seconds_per_epoch * 2 * (i + 1),
+             "success_01": s, "success_005": s / 2, "drops": drops, "standard_success": s}
+            for i, s in enumerate(successes)])
+
+    curve("fork", [0.9, 0.2, 0.4, 0.6], drops=1, seconds_per_epoch=240.0)
+    curve("control", [0.9, 0.5, 0.7, 0.3], drops=0, seconds_per_epoch=120.0)
+    lines = window_table(4, 8, ["fork", "control"], tmp_path).splitlines()
+    assert lines[2] == "| fork | 3 | 0.40 (0.20-0.60) | 0.20 | 3 | 240 |"  # epoch 2 lies outside the window
+    assert lines[3] == "| control | 3 | 0.50 (0.30-0.70) | 0.25 | 0 | 120 |"
+    with pytest.raises(ValueError, match="no validation in epochs 10-12"):
+        window_table(10, 12, ["fork"], tmp_path)
+    with pytest.raises(KeyError):
+        window_table(4, 8, ["missing"], tmp_path)
+    assert len(window_table(10, 12, directory=tmp_path).splitlines()) == 2  # default: only curves in the window
+
+
 # ---------------------------------------------------------------------------- scaling out
 def test_subproc_vec_env_collects_the_cycle_in_parallel_processes():
     from stable_baselines3.common.vec_env import SubprocVecEnv
