@@ -52,6 +52,19 @@ def positive_float(text: str) -> float:
     return value
 
 
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (a clear message otherwise)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
 _positive_int = int_at_least(1)
 _nonneg_int = int_at_least(0)
 
@@ -89,6 +102,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
     p.add_argument("--target-clip", choices=["recipe", "reward_range"], default="recipe",
                    help="critic target clip: [-1/(1-gamma), 0] (the public HER recipe, default) or the reward's range")
+    p.add_argument("--dense-scale", type=positive_float, default=None,
+                   help="k of the dense reward -k*d + r_b (default 1; 0.3183 = 1/pi with --dense-bonus 0 keeps every "
+                        "return inside the recipe's critic clip)")
+    p.add_argument("--dense-bonus", type=finite_float, default=None,
+                   help="r_b of the dense reward, paid under 0.05 rad (default 1)")
     p.add_argument("--no-keep-buffer", action="store_true",
                    help="do not write the replay buffer at the end of a stage (about 1.3 kB per transition)")
     p.add_argument("--no-progress", action="store_true")
@@ -116,6 +134,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 cfg.batch_size = args.batch_size
             if args.keep_top is not None:
                 cfg.keep_top = args.keep_top
+            if args.dense_scale is not None:
+                cfg.dense_scale = args.dense_scale
+            if args.dense_bonus is not None:
+                cfg.dense_bonus = args.dense_bonus
             try:
                 cfg.validate()
             except ValueError as exc:

@@ -44,8 +44,11 @@ block's and the goal's orientation (rad; the absolute value makes ``q`` and
 puts them 2 pi apart):
 
 * ``sparse``: ``0`` if ``d < 0.1`` else ``-1`` (success: ``d < 0.1``);
-* ``dense``: ``-d + r_b`` with the bonus ``r_b = dense_bonus`` (default 1.0)
-  when ``d < 0.05`` and 0 otherwise (success: ``d < 0.05``).
+* ``dense``: ``-k d + r_b`` with the scale ``k = dense_scale`` (default 1.0) and the bonus
+  ``r_b = dense_bonus`` (default 1.0) when ``d < 0.05`` and 0 otherwise (success: ``d < 0.05``).
+  ``dense_scale=1/pi, dense_bonus=0`` puts every reward in ``[-1, 0]``, so every return lies inside the
+  public HER recipe's critic clip ``[-1/(1-gamma), 0]``; with the defaults the clip cuts the returns of
+  states more than about 1 rad from the goal to the same value, and the bonus's positive returns to 0.
 
 Timing of goals and rewards: the reward of ``step`` scores the block against
 the goal that was active while the action ran (``g_t``); the returned
@@ -125,8 +128,16 @@ def rotation_distance(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(quat_a, dtype=np.float64)
     b = np.asarray(quat_b, dtype=np.float64)
-    dot = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
-    return 2.0 * np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+    # the sums in a fixed order, as in _distance_scalar, so one goal and a batch of them agree bit for bit
+    a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    b0, b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    nb = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
+    dot = np.abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
+    return 2.0 * np.arccos(np.minimum(dot, 1.0))
+
+
+_ARCCOS = np.arccos
 
 
 def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
@@ -137,7 +148,7 @@ def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
     na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
     nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
     dot = abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
-    return 2.0 * math.acos(min(dot, 1.0))
+    return 2.0 * float(_ARCCOS(min(dot, 1.0)))  # NumPy's arccos, as the batch path (math.acos can differ by an ulp)
 
 
 def _yaw_scalar(q: np.ndarray) -> float:
@@ -168,6 +179,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             for upstream's standard task (one random goal held for the episode).
         initial_angle: default initial block z angle (rad), or ``None`` for uniform in (-pi, pi).
         dense_bonus: ``r_b`` of the dense reward, given when the error is under 0.05 rad.
+        dense_scale: ``k`` of the dense reward ``-k d + r_b`` (> 0).
         drop_height: world z (m) of the block's centre below which it is dropped.
         terminate_on_drop: end the episode when the block drops (default, for evaluation and
             teleoperation). Training sets it False, as upstream: the episode goes on with the block
@@ -190,6 +202,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         dense_bonus: float = 1.0,
         drop_height: float = DEFAULT_DROP_HEIGHT,
         terminate_on_drop: bool = True,
+        dense_scale: float = 1.0,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -200,7 +213,11 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.reward = reward
         self.max_steps = None if max_steps is None else int(max_steps)
         self.camera = camera
+        if not (math.isfinite(float(dense_bonus)) and math.isfinite(float(dense_scale)) and float(dense_scale) > 0):
+            raise ValueError(f"dense_bonus must be finite and dense_scale finite and > 0, got {dense_bonus!r}, "
+                             f"{dense_scale!r}")
         self.dense_bonus = float(dense_bonus)
+        self.dense_scale = float(dense_scale)
         self.drop_height = float(drop_height)
         self.terminate_on_drop = bool(terminate_on_drop)
         self.default_goal_source = goal_source
@@ -218,14 +235,14 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.render_mode = render_mode
         EzPickle.__init__(
             self, reward, max_steps, render_mode, width, height, camera, goal_source, initial_angle, dense_bonus,
-            drop_height, terminate_on_drop,
+            drop_height, terminate_on_drop, dense_scale,
         )
         self._t = 0
         self._angle = 0.0
         self._yaw = 0.0
         self._goal_angle = 0.0
         self._next_initial_angle: float | None = None
-        self.reward_range = (-math.pi, self.dense_bonus) if reward == "dense" else (-1.0, 0.0)
+        self.reward_range = ((-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0))
 
     # ------------------------------------------------------------------ setup
     def _initialize_simulation(self) -> None:
@@ -281,14 +298,14 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         if self.reward == "sparse":
             r = -(d >= SPARSE_THRESHOLD).astype(np.float64)
         else:
-            r = -d + self.dense_bonus * (d < DENSE_THRESHOLD)
+            r = -self.dense_scale * d + self.dense_bonus * (d < DENSE_THRESHOLD)
         return r if r.ndim else float(r)
 
     def _reward_of_distance(self, d: float) -> float:
         """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad)."""
         if self.reward == "sparse":
             return -1.0 if d >= SPARSE_THRESHOLD else 0.0
-        return -d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
+        return -self.dense_scale * d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
 
     def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> bool:
         if not isinstance(info, dict):
@@ -544,7 +561,7 @@ def make_env(
     """Create the telemanipulation environment (unwrapped, so ``set_goal`` and friends are at hand).
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
-    ``initial_angle``, ``dense_bonus``, ``drop_height``).
+    ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

@@ -137,6 +137,11 @@ class TrainConfig:
     """Clip of the critic's TD target: ``"recipe"`` = ``[-1/(1-gamma), 0]`` as the public HER implementation
     does for every reward (``clip_return``, ``clip_pos_returns``); ``"reward_range"`` = the discounted range of the
     reward, ``[r_min, r_max] / (1-gamma)`` (``[-157, 50]`` for the dense reward), what runs before this field used."""
+    dense_scale: float = 1.0
+    """``k`` of the dense reward ``-k d + r_b`` (:class:`efold_lib.env.EfoldBlockEnv`); ``1/pi`` with
+    ``dense_bonus = 0`` keeps every return inside the recipe's clip ``[-1/(1-gamma), 0]``."""
+    dense_bonus: float = 1.0
+    """``r_b`` of the dense reward, paid while the error is under 0.05 rad."""
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
@@ -192,6 +197,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.target_clip not in TARGET_CLIPS:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
+        if not (math.isfinite(self.dense_scale) and self.dense_scale > 0 and math.isfinite(self.dense_bonus)):
+            raise ValueError(f"dense_scale must be finite and > 0 and dense_bonus finite, got {self.dense_scale!r}, "
+                             f"{self.dense_bonus!r}")
         if self.episodes_per_cycle % self.n_envs:
             raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
                              f"({self.n_envs})")
@@ -371,7 +379,8 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     """The training environment: EfoldBlockEnv + curriculum, in a normalising VecEnv."""
 
     def thunk() -> gymnasium.Env:
-        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False)
+        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False,
+                       **reward_kwargs(cfg))
         return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs)
 
     if cfg.n_envs > 1:
@@ -385,6 +394,11 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
         venv, norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
         norm_obs_keys=["observation", "desired_goal"],
     )
+
+
+def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
+    """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``)."""
+    return {"dense_scale": float(cfg.dense_scale), "dense_bonus": float(cfg.dense_bonus)}
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
@@ -419,7 +433,8 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         verbose=0,
     )
     if cfg.algo == "ddpg":
-        base = make_env(reward=cfg.reward, max_steps=cfg.episode_steps)  # the reward's range (the env may be remote)
+        # the reward's range, from a local env (the training env may be remote)
+        base = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, **reward_kwargs(cfg))
         q_clip = q_clip_for(cfg, base)
         base.close()
         n_act = venv.action_space.shape[0]
@@ -966,7 +981,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
-    ``_bs<N>`` when the minibatch is not the recipe's 256."""
+    ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
+    reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
@@ -976,6 +992,13 @@ def curve_name(cfg: dict[str, Any]) -> str:
     batch = int(cfg.get("batch_size", TrainConfig.batch_size))
     if batch != TrainConfig.batch_size:
         tail += f"_bs{batch}"
+    if cfg["reward"] == "dense":
+        scale = float(cfg.get("dense_scale", TrainConfig.dense_scale))
+        bonus = float(cfg.get("dense_bonus", TrainConfig.dense_bonus))
+        if scale != TrainConfig.dense_scale:
+            tail += f"_dscale{scale:.3g}"
+        if bonus != TrainConfig.dense_bonus:
+            tail += f"_dbonus{bonus:g}"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

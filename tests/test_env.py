@@ -82,6 +82,21 @@ def test_dense_reward_values(dense):
     assert dense.compute_reward(_pose(-1.0), g) == pytest.approx(-2.0)
 
 
+def test_dense_reward_scale_and_bonus():
+    env = make_env("dense", max_steps=5, dense_scale=1 / math.pi, dense_bonus=0.0)
+    g = _pose(1.0)
+    assert env.compute_reward(_pose(1.5), g) == pytest.approx(-0.5 / math.pi)
+    assert env.compute_reward(_pose(1.03), g) == pytest.approx(-0.03 / math.pi)  # no bonus
+    assert env.compute_reward(_pose(1.0 + math.pi), g) == pytest.approx(-1.0)
+    assert env.reward_range == pytest.approx((-1.0, 0.0))
+    batch = env.compute_reward(np.stack([_pose(1.5), _pose(1.03)]), np.stack([g, g]))
+    np.testing.assert_allclose(batch, [-0.5 / math.pi, -0.03 / math.pi])
+    for bad in ({"dense_scale": 0.0}, {"dense_scale": -1.0}, {"dense_scale": math.nan}, {"dense_bonus": math.inf}):
+        with pytest.raises(ValueError, match="dense_"):
+            make_env("dense", **bad)
+    env.close()
+
+
 @pytest.mark.parametrize("reward", ["dense", "sparse"])
 def test_q_and_minus_q_score_the_same(reward, dense, sparse):
     env = dense if reward == "dense" else sparse
@@ -103,7 +118,19 @@ def test_vectorised_reward_equals_scalar(dense, sparse):
         batch = env.compute_reward(achieved, desired, None)
         assert batch.shape == (64,)
         scalar = [env.compute_reward(a, d, None) for a, d in zip(achieved, desired)]
-        np.testing.assert_allclose(batch, scalar)
+        np.testing.assert_array_equal(batch, scalar)  # bit for bit (SB3's check_env asks for ==)
+
+
+def test_batch_and_single_rotation_distance_agree_bit_for_bit():
+    from efold_lib.env import _distance_scalar
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(3000, 4))
+    b = rng.normal(size=(3000, 4))
+    b[:1000] = a[:1000] + 1e-5 * rng.normal(size=(1000, 4))  # near the goal, where arccos is steepest
+    batch = rotation_distance(a, b)
+    assert np.array_equal(batch, [_distance_scalar(x, y) for x, y in zip(a, b)])
+    assert np.array_equal(batch[:50], [rotation_distance(x[None], y[None])[0] for x, y in zip(a[:50], b[:50])])
 
 
 @pytest.mark.parametrize("reward", ["dense", "sparse"])

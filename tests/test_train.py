@@ -162,6 +162,23 @@ def test_curve_names_tell_the_variants_apart():
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
     assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
+    assert (name(reward="dense", dense_scale=1 / math.pi, dense_bonus=0.0)
+            == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0")
+    assert name(reward="sparse", dense_scale=0.5) == "ddpg_sparse_seed0"  # the dense settings do not touch sparse
+
+
+def test_a_scaled_dense_run_trains_on_its_own_reward():
+    cfg = TrainConfig(**{**TINY, "reward": "dense", "dense_scale": 1 / math.pi, "dense_bonus": 0.0})
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    assert model.q_clip == pytest.approx((-50.0, 0.0))
+    model.learn(total_timesteps=200)
+    data = model.replay_buffer.sample(64, env=model._vec_normalize_env)
+    r = data.rewards.numpy()
+    assert r.min() >= -1.0 and r.max() <= 0.0 and r.min() < -0.05  # -d/pi: inside [-1, 0], no bonus
+    venv.close()
+    with pytest.raises(ValueError, match="dense_scale"):
+        TrainConfig(reward="dense", dense_scale=0.0).validate()
 
 
 def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
@@ -298,6 +315,12 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert [(c.seed, c.learning_rate, c.keep_top, c.batch_size) for c in seen] == [(0, 3e-4, 0, 1024), (1, 3e-4, 0, 1024)]
     assert main(["train", "--out", str(tmp_path), "--learning-rate", "-1"]) == 2
     assert main(["train", "--out", str(tmp_path), "--batch-size", "0"]) == 2
+    seen.clear()
+    assert main(["train", "--reward", "dense", "--out", str(tmp_path), "--dense-scale", "0.5", "--dense-bonus", "0",
+                 "--no-progress"]) == 0
+    assert [(c.dense_scale, c.dense_bonus) for c in seen] == [(0.5, 0.0)]
+    assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
+    assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
 
 def test_a_checkpoint_from_before_kept_buffers_counts_every_resume_as_lost(tmp_path):
