@@ -137,9 +137,6 @@ def rotation_distance(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(np.minimum(dot, 1.0))
 
 
-_ARCCOS = np.arccos
-
-
 def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
     """:func:`rotation_distance` of two single quaternions with float math (the per-step path: NumPy's per-call
     overhead on 4-element arrays costs more than the arithmetic)."""
@@ -148,7 +145,7 @@ def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
     na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
     nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
     dot = abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
-    return 2.0 * float(_ARCCOS(min(dot, 1.0)))  # NumPy's arccos, as the batch path (math.acos can differ by an ulp)
+    return 2.0 * float(np.arccos(min(dot, 1.0)))  # NumPy's arccos, as the batch path (math.acos can differ by an ulp)
 
 
 def _yaw_scalar(q: np.ndarray) -> float:
