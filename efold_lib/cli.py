@@ -107,6 +107,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                         "return inside the recipe's critic clip)")
     p.add_argument("--dense-bonus", type=finite_float, default=None,
                    help="r_b of the dense reward, paid under 0.05 rad (default 1)")
+    p.add_argument("--goal-stats", choices=["her", "desired"], default="her",
+                   help="goal normaliser statistics: the goals trained on, HER's relabelled ones included (default, "
+                        "as the public recipe) or the desired goals only (the runs before this option)")
     p.add_argument("--no-keep-buffer", action="store_true",
                    help="do not write the replay buffer at the end of a stage (about 1.3 kB per transition)")
     p.add_argument("--no-progress", action="store_true")
@@ -121,7 +124,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         for seed in args.seed:
             cfg = TrainConfig(reward=reward, algo=args.algo, seed=seed, epochs=args.epochs, eval_every=args.eval_every,
                               threads=args.threads, human_goals=args.goals == "human", n_envs=args.envs,
-                              keep_buffer=not args.no_keep_buffer, target_clip=args.target_clip)
+                              keep_buffer=not args.no_keep_buffer, target_clip=args.target_clip,
+                              goal_stats=args.goal_stats)
             if args.cycles is not None:
                 cfg.cycles_per_epoch = args.cycles
             if args.val_trials is not None:

@@ -16,7 +16,10 @@ PyTorch HER implementation the authors built on), on stable-baselines3:
 * inputs: raw observation and goal clipped to +-200, normalised by running
   mean/std and clipped to +-5 (``VecNormalize`` on ``observation`` and
   ``desired_goal``); the networks see only ``[observation, desired_goal]``
-  (68 inputs, :class:`ObsGoalExtractor`), never the achieved goal;
+  (68 inputs, :class:`ObsGoalExtractor`), never the achieved goal. The goal's
+  statistics are those of the goals the networks train on, HER's relabelled
+  achieved goals included, as the public implementation's goal normaliser
+  (:class:`HerGoalNormalize`, ``TrainConfig.goal_stats``);
 * episodes of 100 steps with a random initial block pose and goals from
   :class:`efold_lib.goals.HumanLike` (the goal moves during the episode).
 
@@ -65,6 +68,7 @@ CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 PROGRESS = "progress.csv"
 TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
+GOAL_STATS: tuple[str, ...] = ("her", "desired")
 REPLAY = "replay_buffer.npz"
 TOP = "top"
 STOP = "STOP"
@@ -142,6 +146,13 @@ class TrainConfig:
     ``dense_bonus = 0`` keeps every return inside the recipe's clip ``[-1/(1-gamma), 0]``."""
     dense_bonus: float = 1.0
     """``r_b`` of the dense reward, paid while the error is under 0.05 rad."""
+    goal_stats: str = "her"
+    """Statistics of the goal normaliser: ``"her"`` = the goals the networks train on, a mix of ``her_k`` achieved
+    goals (HER's relabelled goals) per desired goal, as the public implementation's normaliser, which it updates
+    with the relabelled goals of each stored episode; ``"desired"`` = the desired goals only (SB3's ``VecNormalize``,
+    what runs before this field used). With ``"desired"`` the goal quaternion's x and y, always 0 in a desired
+    z-rotation goal, get a std of 1e-4, so a relabelled goal's small tilt reads as +-5 (the clip) and the networks
+    can tell relabelled goals from real ones by those two inputs alone."""
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
@@ -182,6 +193,7 @@ class TrainConfig:
         kw = {k: v for k, v in d.items() if k in known}
         # a run saved before the field: what it was trained with (for sparse the two clips are the same)
         kw.setdefault("target_clip", "recipe" if kw.get("reward") == "sparse" else "reward_range")
+        kw.setdefault("goal_stats", "desired")
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
@@ -197,6 +209,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.target_clip not in TARGET_CLIPS:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
+        if self.goal_stats not in GOAL_STATS:
+            raise ValueError(f"goal_stats must be one of {', '.join(GOAL_STATS)}, got {self.goal_stats!r}")
         if not (math.isfinite(self.dense_scale) and self.dense_scale > 0 and math.isfinite(self.dense_bonus)):
             raise ValueError(f"dense_scale must be finite and > 0 and dense_bonus finite, got {self.dense_scale!r}, "
                              f"{self.dense_bonus!r}")
@@ -390,10 +404,37 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     else:
         venv = DummyVecEnv([thunk])
     venv.seed(cfg.seed)
-    return VecNormalize(
-        venv, norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
-        norm_obs_keys=["observation", "desired_goal"],
-    )
+    kw: dict[str, Any] = dict(norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
+                              norm_obs_keys=["observation", "desired_goal"])
+    if cfg.goal_stats == "her":
+        return HerGoalNormalize(venv, achieved_weight=cfg.her_k, **kw)
+    return VecNormalize(venv, **kw)
+
+
+class HerGoalNormalize(VecNormalize):
+    """``VecNormalize`` whose ``desired_goal`` statistics also take in the achieved goals, ``achieved_weight`` times
+    each (``her_k``): the mix of goals HER's ``future`` sampling feeds the networks (``k`` relabelled achieved goals
+    per desired one), as the public implementation's goal normaliser. Everything else is SB3's."""
+
+    def __init__(self, venv: Any, achieved_weight: int = 4, **kwargs: Any) -> None:
+        super().__init__(venv, **kwargs)
+        self.achieved_weight = int(achieved_weight)
+
+    def _update_goal_stats(self) -> None:
+        obs = self.old_obs  # the raw observation SB3 just took its statistics from
+        if self.training and self.norm_obs and self.achieved_weight > 0 and isinstance(obs, dict):
+            ag = np.asarray(obs["achieved_goal"], dtype=np.float64)
+            self.obs_rms["desired_goal"].update(np.repeat(ag, self.achieved_weight, axis=0))
+
+    def step_wait(self) -> Any:
+        out = super().step_wait()
+        self._update_goal_stats()
+        return out
+
+    def reset(self) -> Any:
+        out = super().reset()
+        self._update_goal_stats()
+        return out
 
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
@@ -982,7 +1023,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
     ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
-    reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus)."""
+    reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
+    normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
@@ -999,6 +1041,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
             tail += f"_dscale{scale:.3g}"
         if bonus != TrainConfig.dense_bonus:
             tail += f"_dbonus{bonus:g}"
+    if cfg.get("goal_stats", "desired") == "her":
+        tail += "_her_gstats"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

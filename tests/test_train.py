@@ -94,6 +94,48 @@ def test_normaliser_clips_raw_and_normalised_inputs():
     np.testing.assert_array_equal(norm["achieved_goal"][0], np.zeros(7))  # not normalised
 
 
+@pytest.mark.parametrize("goal_stats", ["her", "desired"])
+def test_goal_normaliser_takes_in_the_goals_the_networks_train_on(goal_stats):
+    from efold_lib.train import HerGoalNormalize
+
+    cfg, venv, model = _model(goal_stats=goal_stats)
+    assert isinstance(venv, HerGoalNormalize) == (goal_stats == "her")
+    rms = venv.obs_rms["desired_goal"]
+    desired, achieved = [], []
+    venv.reset()
+    desired.append(venv.get_original_obs()["desired_goal"][0])
+    achieved.append(venv.get_original_obs()["achieved_goal"][0])
+    rng = np.random.default_rng(0)
+    for _ in range(120):  # past an episode end (TINY: 50 steps), where the VecEnv resets by itself
+        venv.step(rng.uniform(-1, 1, (1, 20)))
+        raw = venv.get_original_obs()
+        desired.append(raw["desired_goal"][0])
+        achieved.append(raw["achieved_goal"][0])
+    d, a = np.array(desired), np.array(achieved)
+    k = cfg.her_k if goal_stats == "her" else 0
+    mix = np.concatenate([d] + [a] * k)  # k relabelled achieved goals per desired goal, as HER samples them
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    expected = RunningMeanStd(shape=(7,))  # SB3's prior (mean 0, var 1, count 1e-4), then the mix in one batch
+    expected.update(mix)
+    assert rms.count == pytest.approx(expected.count)
+    np.testing.assert_allclose(rms.mean, expected.mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rms.var, expected.var, rtol=1e-6, atol=1e-15)
+    xy_std = np.sqrt(rms.var[4:6])  # the goal quaternion's x and y: 0 in every desired z-rotation goal
+    if goal_stats == "her":  # the tilt of the achieved goals: a few hundredths
+        assert (xy_std > 0.01).all()
+    else:  # only SB3's prior (var 1 at count 1e-4) keeps it off 0, and it shrinks as 1/sqrt(count)
+        np.testing.assert_allclose(xy_std, np.sqrt(1e-4 / rms.count), rtol=1e-3)
+    venv.close()
+
+
+def test_runs_from_before_goal_stats_resume_with_desired_goal_statistics():
+    assert TrainConfig.from_json({"reward": "sparse"}).goal_stats == "desired"
+    assert TrainConfig().goal_stats == "her"
+    with pytest.raises(ValueError, match="goal_stats"):
+        TrainConfig(goal_stats="both").validate()
+
+
 def test_random_eps_replaces_actions_and_zero_eps_keeps_the_policy():
     _, venv, model = _model(random_eps=1.0, action_noise=0.0, learning_starts=0)
     model.action_noise = None
@@ -139,7 +181,7 @@ def test_critic_target_clip_follows_the_recipe_or_the_return_range():
     _, venv, ranged = _model(reward="dense", target_clip="reward_range")
     assert ranged.q_clip == pytest.approx((-math.pi / 0.02, 1.0 / 0.02))
     # a config saved before the field existed resumes with the clip it was trained with
-    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
+    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k not in ("target_clip", "goal_stats")}
     assert TrainConfig.from_json(old).target_clip == "reward_range"
     old_sparse = {k: v for k, v in TrainConfig(reward="sparse").to_json().items() if k != "target_clip"}
     assert TrainConfig.from_json(old_sparse).target_clip == "recipe"  # the same clip: no change to report on resume
@@ -151,20 +193,21 @@ def test_curve_names_tell_the_variants_apart():
     from efold_lib.train import curve_name
 
     def name(**kw):
-        return curve_name(TrainConfig(**kw).to_json())
+        return curve_name(TrainConfig(**{"goal_stats": "desired", **kw}).to_json())
 
     assert name(reward="sparse", seed=2) == "ddpg_sparse_seed2"
     assert name(reward="sparse", human_goals=False) == "ddpg_sparse_seed0_upstream_goals"
     assert name(reward="dense") == "ddpg_dense_seed0_recipe_clip"
     assert name(reward="dense", target_clip="reward_range") == "ddpg_dense_seed0"
     assert name(reward="sparse", target_clip="reward_range") == name(reward="sparse")  # the same clip for sparse
-    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k != "target_clip"}
+    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k not in ("target_clip", "goal_stats")}
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
     assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
     assert (name(reward="dense", dense_scale=1 / math.pi, dense_bonus=0.0)
             == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0")
-    assert name(reward="sparse", dense_scale=0.5) == "ddpg_sparse_seed0"  # the dense settings do not touch sparse
+    assert name(reward="sparse", dense_scale=0.5, goal_stats="desired") == "ddpg_sparse_seed0"  # dense-only settings
+    assert name(reward="sparse", human_goals=False, goal_stats="her") == "ddpg_sparse_seed0_upstream_goals_her_gstats"
 
 
 def test_a_scaled_dense_run_trains_on_its_own_reward():
@@ -318,7 +361,11 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     seen.clear()
     assert main(["train", "--reward", "dense", "--out", str(tmp_path), "--dense-scale", "0.5", "--dense-bonus", "0",
                  "--no-progress"]) == 0
-    assert [(c.dense_scale, c.dense_bonus) for c in seen] == [(0.5, 0.0)]
+    assert [(c.dense_scale, c.dense_bonus, c.goal_stats) for c in seen] == [(0.5, 0.0, "her")]
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goal-stats", "desired",
+                 "--no-progress"]) == 0
+    assert [c.goal_stats for c in seen] == ["desired"]
     assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
@@ -536,7 +583,8 @@ def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
     train(TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse"}), run, progress=False)
     dest = tr.ship(run, "mine")
     assert dest == tmp_path / "policies" / "mine" and load_policy(dest).metadata["metadata"]["epoch"] == 1
-    curve = tmp_path / "training" / f"ddpg_sparse_seed0_bs{TINY['batch_size']}.csv"  # TINY's batch is not the recipe's
+    # TINY's batch is not the recipe's; the goal normaliser takes in HER's goals
+    curve = tmp_path / "training" / f"ddpg_sparse_seed0_bs{TINY['batch_size']}_her_gstats.csv"
     assert curve.read_text() == (run / "progress.csv").read_text()
     with pytest.raises(FileNotFoundError):
         tr.ship(run, "other", which="top/epoch_9999")
