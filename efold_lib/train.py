@@ -389,28 +389,6 @@ ALGOS = {"ddpg": lambda: EfoldDDPG, "sac": lambda: SAC, "tqc": _tqc_class}
 
 
 # ---------------------------------------------------------------------------- building a run
-def make_vec_env(cfg: TrainConfig) -> VecNormalize:
-    """The training environment: EfoldBlockEnv + curriculum, in a normalising VecEnv."""
-
-    def thunk() -> gymnasium.Env:
-        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False,
-                       **reward_kwargs(cfg))
-        return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs)
-
-    if cfg.n_envs > 1:
-        from stable_baselines3.common.vec_env import SubprocVecEnv
-
-        venv: Any = SubprocVecEnv([thunk] * int(cfg.n_envs), start_method="spawn")
-    else:
-        venv = DummyVecEnv([thunk])
-    venv.seed(cfg.seed)
-    kw: dict[str, Any] = dict(norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
-                              norm_obs_keys=["observation", "desired_goal"])
-    if cfg.goal_stats == "her":
-        return HerGoalNormalize(venv, achieved_weight=cfg.her_k, **kw)
-    return VecNormalize(venv, **kw)
-
-
 class HerGoalNormalize(VecNormalize):
     """``VecNormalize`` whose ``desired_goal`` statistics also take in the achieved goals, ``achieved_weight`` times
     each (``her_k``): the mix of goals HER's ``future`` sampling feeds the networks (``k`` relabelled achieved goals
@@ -435,6 +413,28 @@ class HerGoalNormalize(VecNormalize):
         out = super().reset()
         self._update_goal_stats()
         return out
+
+
+def make_vec_env(cfg: TrainConfig) -> VecNormalize:
+    """The training environment: EfoldBlockEnv + curriculum, in a normalising VecEnv."""
+
+    def thunk() -> gymnasium.Env:
+        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False,
+                       **reward_kwargs(cfg))
+        return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs)
+
+    if cfg.n_envs > 1:
+        from stable_baselines3.common.vec_env import SubprocVecEnv
+
+        venv: Any = SubprocVecEnv([thunk] * int(cfg.n_envs), start_method="spawn")
+    else:
+        venv = DummyVecEnv([thunk])
+    venv.seed(cfg.seed)
+    kw: dict[str, Any] = dict(norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
+                              norm_obs_keys=["observation", "desired_goal"])
+    if cfg.goal_stats == "her":
+        return HerGoalNormalize(venv, achieved_weight=cfg.her_k, **kw)
+    return VecNormalize(venv, **kw)
 
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
