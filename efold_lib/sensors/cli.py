@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from efold_lib.cli import CliError
+from efold_lib.cli import CliError, finite_float, int_at_least
 from efold_lib.paths import REPO_DIR
 
 __all__ = ["add_cli_commands", "write_marker", "photo_markers", "SHARED_PHOTOS_DIR"]
@@ -169,35 +169,15 @@ def _cmd_aruco_angle(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finite_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(x):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return x
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
-
-
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``marker`` and ``aruco-angle`` to ``python -m efold_lib``."""
     p = sub.add_parser("marker", help="write a printable ArUco marker (PNG or true-size PDF) for the operator's block")
-    p.add_argument("--id", type=_nonneg_int, default=0, help="marker id (default 0)")
-    p.add_argument("--size-mm", type=_finite_float, default=40.0, help="side of the black square in mm (default 40)")
+    p.add_argument("--id", type=int_at_least(0), default=0, help="marker id (default 0)")
+    p.add_argument("--size-mm", type=finite_float, default=40.0, help="side of the black square in mm (default 40)")
     p.add_argument("--out", type=Path, required=True, help="output file, .png or .pdf")
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
-    p.add_argument("--dpi", type=_finite_float, default=300.0, help="PNG resolution (default 300)")
-    p.add_argument("--margin-mm", type=_finite_float, default=None, help="white margin (default size/8, >= 3 mm)")
+    p.add_argument("--dpi", type=finite_float, default=300.0, help="PNG resolution (default 300)")
+    p.add_argument("--margin-mm", type=finite_float, default=None, help="white margin (default size/8, >= 3 mm)")
     p.set_defaults(func=_cmd_marker)
 
     p = sub.add_parser("aruco-angle", help="detect ArUco markers in a photo and print their in-plane angles as JSON")
