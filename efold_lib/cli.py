@@ -108,6 +108,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal-stats", choices=["her", "desired"], default="her",
                    help="goal normaliser statistics: the goals trained on, HER's relabelled ones included (default, "
                         "as the public recipe) or the desired goals only (the runs before this option)")
+    p.add_argument("--drop-fails", choices=["on", "off"], default="on",
+                   help="a dropped block scores as a failure for every goal, HER's relabelled ones included (default "
+                        "on); off: upstream's reward, where a block on the floor achieves the goals relabelled from "
+                        "its own pose (the runs before this option)")
     p.add_argument("--no-keep-buffer", action="store_true",
                    help="do not write the replay buffer at the end of a stage (about 1.3 kB per transition)")
     p.add_argument("--no-progress", action="store_true")
@@ -123,7 +127,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             cfg = TrainConfig(reward=reward, algo=args.algo, seed=seed, epochs=args.epochs, eval_every=args.eval_every,
                               threads=args.threads, human_goals=args.goals == "human", n_envs=args.envs,
                               keep_buffer=not args.no_keep_buffer, target_clip=args.target_clip,
-                              goal_stats=args.goal_stats)
+                              goal_stats=args.goal_stats, drop_fails=args.drop_fails == "on")
             if args.cycles is not None:
                 cfg.cycles_per_epoch = args.cycles
             if args.val_trials is not None:

@@ -50,6 +50,13 @@ puts them 2 pi apart):
   public HER recipe's critic clip ``[-1/(1-gamma), 0]``; with the defaults the clip cuts the returns of
   states more than about 1 rad from the goal to the same value, and the bonus's positive returns to 0.
 
+With ``drop_fails=True`` a block whose centre is below ``drop_height`` (the achieved goal's z, so
+the rule is a function of the achieved goal alone and HER can apply it to relabelled goals) scores
+as the largest error, ``d = pi``, whatever the goal: ``-1`` (sparse) or ``-k pi`` (dense, no bonus).
+Without it (upstream's rule, the default) a block lying still on the floor "achieves" every goal
+that HER relabels from its own pose, so a drop followed by reward 0 for the rest of the episode is
+a strategy the critic can learn to value.
+
 Timing of goals and rewards: the reward of ``step`` scores the block against
 the goal that was active while the action ran (``g_t``); the returned
 observation already carries the next goal ``g_{t+1}`` (from the goal source,
@@ -182,6 +189,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             teleoperation). Training sets it False, as upstream: the episode goes on with the block
             on the floor and keeps scoring, so dropping can never look like an escape from
             negative rewards (with termination, an early drop ends the stream of -1 or -d rewards).
+        drop_fails: score a block below ``drop_height`` as a failure for every goal (see the module
+            docstring); default False, upstream's reward.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -200,6 +209,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         drop_height: float = DEFAULT_DROP_HEIGHT,
         terminate_on_drop: bool = True,
         dense_scale: float = 1.0,
+        drop_fails: bool = False,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -217,6 +227,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.dense_scale = float(dense_scale)
         self.drop_height = float(drop_height)
         self.terminate_on_drop = bool(terminate_on_drop)
+        self.drop_fails = bool(drop_fails)
         self.default_goal_source = goal_source
         self.default_initial_angle = initial_angle
         self._goal_source: GoalSource | None = None
@@ -232,7 +243,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.render_mode = render_mode
         EzPickle.__init__(
             self, reward, max_steps, render_mode, width, height, camera, goal_source, initial_angle, dense_bonus,
-            drop_height, terminate_on_drop, dense_scale,
+            drop_height, terminate_on_drop, dense_scale, drop_fails,
         )
         self._t = 0
         self._angle = 0.0
@@ -290,16 +301,21 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         """Reward for (batches of) achieved and desired goals, ``(..., 7)`` each; see the module docstring."""
         ag, dg = np.asarray(achieved_goal), np.asarray(desired_goal)
         if ag.ndim == 1 and dg.ndim == 1:  # one goal: the same float math as env.step, bit for bit
-            return self._reward_of_distance(_distance_scalar(ag[3:7].astype(np.float64), dg[3:7].astype(np.float64)))
-        d = rotation_distance(np.asarray(achieved_goal)[..., 3:7], np.asarray(desired_goal)[..., 3:7])
+            d1 = _distance_scalar(ag[3:7].astype(np.float64), dg[3:7].astype(np.float64))
+            return self._reward_of_distance(d1, float(ag[2]))
+        d = rotation_distance(ag[..., 3:7], dg[..., 3:7])
+        if self.drop_fails:
+            d = np.where(np.broadcast_to(ag[..., 2], d.shape) < self.drop_height, np.pi, d)
         if self.reward == "sparse":
             r = -(d >= SPARSE_THRESHOLD).astype(np.float64)
         else:
             r = -self.dense_scale * d + self.dense_bonus * (d < DENSE_THRESHOLD)
         return r if r.ndim else float(r)
 
-    def _reward_of_distance(self, d: float) -> float:
-        """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad)."""
+    def _reward_of_distance(self, d: float, z: float) -> float:
+        """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad) and the block's z (m)."""
+        if self.drop_fails and z < self.drop_height:
+            d = math.pi
         if self.reward == "sparse":
             return -1.0 if d >= SPARSE_THRESHOLD else 0.0
         return -self.dense_scale * d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
@@ -442,7 +458,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._yaw = yaw
         dropped = (not diverged) and self.block_height < self.drop_height
         dist = _distance_scalar(achieved[3:], step_goal[3:])
-        reward = self._reward_of_distance(dist)
+        reward = self._reward_of_distance(dist, float(achieved[2]))
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:
             self._goal_from_source(self._t)
@@ -558,7 +574,7 @@ def make_env(
     """Create the telemanipulation environment (unwrapped, so ``set_goal`` and friends are at hand).
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
-    ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``).
+    ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

@@ -153,6 +153,12 @@ class TrainConfig:
     what runs before this field used). With ``"desired"`` the goal quaternion's x and y, always 0 in a desired
     z-rotation goal, get a std of 1e-4, so a relabelled goal's small tilt reads as +-5 (the clip) and the networks
     can tell relabelled goals from real ones by those two inputs alone."""
+    drop_fails: bool = True
+    """Score a dropped block (its centre below the env's ``drop_height``) as a failure for every goal, HER's
+    relabelled goals included (:class:`efold_lib.env.EfoldBlockEnv` ``drop_fails``). Training episodes go on after a
+    drop; without this (upstream's reward, what runs before this field used) a block lying still on the floor
+    achieves every goal HER relabels from its pose, so after a drop the relabelled transitions earn 0 (sparse: success)
+    for the rest of the episode, and dropping the block is a way to collect reward."""
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
@@ -194,6 +200,7 @@ class TrainConfig:
         # a run saved before the field: what it was trained with (for sparse the two clips are the same)
         kw.setdefault("target_clip", "recipe" if kw.get("reward") == "sparse" else "reward_range")
         kw.setdefault("goal_stats", "desired")
+        kw.setdefault("drop_fails", False)
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
@@ -209,6 +216,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.target_clip not in TARGET_CLIPS:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
+        if not isinstance(self.drop_fails, bool):
+            raise ValueError(f"drop_fails must be True or False, got {self.drop_fails!r}")
         if self.goal_stats not in GOAL_STATS:
             raise ValueError(f"goal_stats must be one of {', '.join(GOAL_STATS)}, got {self.goal_stats!r}")
         if not (math.isfinite(self.dense_scale) and self.dense_scale > 0 and math.isfinite(self.dense_bonus)):
@@ -438,8 +447,9 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
-    """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``)."""
-    return {"dense_scale": float(cfg.dense_scale), "dense_bonus": float(cfg.dense_bonus)}
+    """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``)."""
+    return {"dense_scale": float(cfg.dense_scale), "dense_bonus": float(cfg.dense_bonus),
+            "drop_fails": bool(cfg.drop_fails)}
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
@@ -1024,7 +1034,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
     ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
     reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
-    normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not)."""
+    normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
+    ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
@@ -1043,6 +1054,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
             tail += f"_dbonus{bonus:g}"
     if cfg.get("goal_stats", "desired") == "her":
         tail += "_her_gstats"
+    if cfg.get("drop_fails", False):
+        tail += "_dropfail"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

@@ -328,6 +328,45 @@ def test_without_terminate_on_drop_the_episode_goes_on_and_keeps_scoring():
     assert truncated
 
 
+@pytest.mark.parametrize("reward", ["dense", "sparse"])
+def test_drop_fails_scores_a_block_off_the_palm_as_a_failure_for_every_goal(reward):
+    env = make_env(reward, max_steps=20, drop_fails=True, dense_scale=0.5)
+    g = _pose(1.0)
+    on_palm, on_floor = _pose(1.0), _pose(1.0)
+    on_floor[2] = 0.03  # below drop_height, the same rotation as the goal
+    worst = -1.0 if reward == "sparse" else -0.5 * math.pi
+    best = 0.0 if reward == "sparse" else 1.0
+    assert env.compute_reward(on_palm, g) == pytest.approx(best)
+    assert env.compute_reward(on_floor, g) == pytest.approx(worst)
+    batch = env.compute_reward(np.stack([on_palm, on_floor, on_floor]), np.stack([g, g, _pose(-2.0)]))
+    np.testing.assert_array_equal(batch, [env.compute_reward(a, d) for a, d in zip([on_palm, on_floor, on_floor],
+                                                                                   [g, g, _pose(-2.0)])])
+    np.testing.assert_allclose(batch, [best, worst, worst])
+    upstream = make_env(reward, max_steps=20, dense_scale=0.5)  # the default: upstream's rule, rotation only
+    assert upstream.compute_reward(on_floor, g) == pytest.approx(best)
+    for e in (env, upstream):
+        e.close()
+
+
+def test_with_drop_fails_a_block_on_the_floor_never_achieves_its_own_pose():
+    """What HER does after a drop: relabel with the pose the block lies in. With drop_fails that earns -1."""
+    rewards = {}
+    for fails in (False, True):
+        env = make_env("sparse", max_steps=20, terminate_on_drop=False, drop_fails=fails)
+        env.reset(seed=5)
+        env.data.qpos[env._obj_qpos.start + 2] = 0.03
+        for _ in range(10):  # let it settle on the floor
+            obs, r, _, _, info = env.step(np.zeros(20))
+        assert info["dropped"] and r == -1.0  # the real goal is missed either way
+        env.set_goal(quat_yaw(obs["achieved_goal"][3:]))  # a goal at the block's own (settled) angle
+        desired = env._get_obs()["desired_goal"].copy()
+        obs, r, _, _, info = env.step(np.zeros(20))
+        assert r == env.compute_reward(obs["achieved_goal"], desired, info)  # step and HER agree
+        rewards[fails] = r
+        env.close()
+    assert rewards == {False: 0.0, True: -1.0}
+
+
 def test_render_without_antialiasing_gives_a_similar_frame():
     env = make_env("sparse", render_mode="rgb_array", width=64, height=64)
     env.reset(seed=0)

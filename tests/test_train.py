@@ -136,6 +136,16 @@ def test_runs_from_before_goal_stats_resume_with_desired_goal_statistics():
         TrainConfig(goal_stats="both").validate()
 
 
+def test_runs_from_before_drop_fails_resume_with_upstreams_reward():
+    assert TrainConfig.from_json({"reward": "sparse"}).drop_fails is False
+    assert TrainConfig().drop_fails is True
+    with pytest.raises(ValueError, match="drop_fails"):
+        TrainConfig(drop_fails="yes").validate()
+    for fails in (False, True):
+        _, venv, _ = _model(reward="sparse", drop_fails=fails)
+        assert venv.venv.envs[0].unwrapped.drop_fails is fails  # the training env gets it (and HER's rewards with it)
+
+
 def test_random_eps_replaces_actions_and_zero_eps_keeps_the_policy():
     _, venv, model = _model(random_eps=1.0, action_noise=0.0, learning_starts=0)
     model.action_noise = None
@@ -193,14 +203,15 @@ def test_curve_names_tell_the_variants_apart():
     from efold_lib.train import curve_name
 
     def name(**kw):
-        return curve_name(TrainConfig(**{"goal_stats": "desired", **kw}).to_json())
+        return curve_name(TrainConfig(**{"goal_stats": "desired", "drop_fails": False, **kw}).to_json())
 
     assert name(reward="sparse", seed=2) == "ddpg_sparse_seed2"
     assert name(reward="sparse", human_goals=False) == "ddpg_sparse_seed0_upstream_goals"
     assert name(reward="dense") == "ddpg_dense_seed0_recipe_clip"
     assert name(reward="dense", target_clip="reward_range") == "ddpg_dense_seed0"
     assert name(reward="sparse", target_clip="reward_range") == name(reward="sparse")  # the same clip for sparse
-    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items() if k not in ("target_clip", "goal_stats")}
+    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items()
+           if k not in ("target_clip", "goal_stats", "drop_fails")}
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
     assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
@@ -208,6 +219,8 @@ def test_curve_names_tell_the_variants_apart():
             == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0")
     assert name(reward="sparse", dense_scale=0.5, goal_stats="desired") == "ddpg_sparse_seed0"  # dense-only settings
     assert name(reward="sparse", human_goals=False, goal_stats="her") == "ddpg_sparse_seed0_upstream_goals_her_gstats"
+    assert name(reward="sparse", goal_stats="her", drop_fails=True) == "ddpg_sparse_seed0_her_gstats_dropfail"
+    assert curve_name(TrainConfig(reward="sparse").to_json()) == "ddpg_sparse_seed0_her_gstats_dropfail"  # defaults
 
 
 def test_a_scaled_dense_run_trains_on_its_own_reward():
@@ -366,6 +379,11 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goal-stats", "desired",
                  "--no-progress"]) == 0
     assert [c.goal_stats for c in seen] == ["desired"]
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--drop-fails", "off", "--no-progress"]) == 0
+    assert [c.drop_fails for c in seen] == [True, False]
+    assert main(["train", "--out", str(tmp_path), "--drop-fails", "maybe"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
@@ -583,8 +601,8 @@ def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
     train(TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse"}), run, progress=False)
     dest = tr.ship(run, "mine")
     assert dest == tmp_path / "policies" / "mine" and load_policy(dest).metadata["metadata"]["epoch"] == 1
-    # TINY's batch is not the recipe's; the goal normaliser takes in HER's goals
-    curve = tmp_path / "training" / f"ddpg_sparse_seed0_bs{TINY['batch_size']}_her_gstats.csv"
+    # TINY's batch is not the recipe's; the goal normaliser takes in HER's goals; a drop fails every goal
+    curve = tmp_path / "training" / f"ddpg_sparse_seed0_bs{TINY['batch_size']}_her_gstats_dropfail.csv"
     assert curve.read_text() == (run / "progress.csv").read_text()
     with pytest.raises(FileNotFoundError):
         tr.ship(run, "other", which="top/epoch_9999")
