@@ -50,9 +50,10 @@ puts them 2 pi apart):
   public HER recipe's critic clip ``[-1/(1-gamma), 0]``; with the defaults the clip cuts the returns of
   states more than about 1 rad from the goal to the same value, and the bonus's positive returns to 0.
 
-With ``drop_fails=True`` a block whose centre is below ``drop_height`` (the achieved goal's z, so
-the rule is a function of the achieved goal alone and HER can apply it to relabelled goals) scores
-as the largest error, ``d = pi``, whatever the goal: ``-1`` (sparse) or ``-k pi`` (dense, no bonus).
+With ``drop_fails=True`` a block whose achieved-goal z is below ``drop_height`` scores as the
+largest error, ``d = pi``, whatever the goal: ``-1`` (sparse) or ``-k pi`` (dense, no bonus). The
+rule reads the achieved goal alone (its position is within a few mm of the centre site that drop
+detection reads), so HER can apply it to relabelled goals.
 Without it (upstream's rule, the default) a block lying still on the floor "achieves" every goal
 that HER relabels from its own pose, so a drop followed by reward 0 for the rest of the episode is
 a strategy the critic can learn to value.
@@ -305,7 +306,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             return self._reward_of_distance(d1, float(ag[2]))
         d = rotation_distance(ag[..., 3:7], dg[..., 3:7])
         if self.drop_fails:
-            d = np.where(np.broadcast_to(ag[..., 2], d.shape) < self.drop_height, np.pi, d)
+            d = np.where(ag[..., 2] < self.drop_height, np.pi, d)
         if self.reward == "sparse":
             r = -(d >= SPARSE_THRESHOLD).astype(np.float64)
         else:
