@@ -112,6 +112,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="a dropped block scores as a failure for every goal, HER's relabelled ones included (default "
                         "on); off: upstream's reward, where a block on the floor achieves the goals relabelled from "
                         "its own pose (the runs before this option)")
+    p.add_argument("--sparse-threshold", type=positive_float, default=None,
+                   help="rotation error (rad) under which the sparse reward pays 0 (default 0.1, upstream's; the "
+                        "validation records 0.1 and 0.05 whatever this is)")
     p.add_argument("--no-keep-buffer", action="store_true",
                    help="do not write the replay buffer at the end of a stage (about 1.3 kB per transition)")
     p.add_argument("--no-progress", action="store_true")
@@ -132,6 +135,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 cfg.cycles_per_epoch = args.cycles
             if args.val_trials is not None:
                 cfg.val_trials = cfg.val_standard_episodes = args.val_trials
+            if args.sparse_threshold is not None:
+                cfg.sparse_threshold = args.sparse_threshold
             if args.learning_starts is not None:
                 cfg.learning_starts = args.learning_starts
             if args.learning_rate is not None:

@@ -43,7 +43,8 @@ block's and the goal's orientation (rad; the absolute value makes ``q`` and
 ``-q``, the same rotation, score the same, where upstream's ``2 arccos(w)``
 puts them 2 pi apart):
 
-* ``sparse``: ``0`` if ``d < 0.1`` else ``-1`` (success: ``d < 0.1``);
+* ``sparse``: ``0`` if ``d < theta`` else ``-1`` (success: ``d < theta``), ``theta = sparse_threshold``
+  (default 0.1 rad, upstream's ``rotation_threshold``);
 * ``dense``: ``-k d + r_b`` with the scale ``k = dense_scale`` (default 1.0) and the bonus
   ``r_b = dense_bonus`` (default 1.0) when ``d < 0.05`` and 0 otherwise (success: ``d < 0.05``).
   ``dense_scale=1/pi, dense_bonus=0`` puts every reward in ``[-1, 0]``, so every return lies inside the
@@ -192,6 +193,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             negative rewards (with termination, an early drop ends the stream of -1 or -d rewards).
         drop_fails: score a block below ``drop_height`` as a failure for every goal (see the module
             docstring); default False, upstream's reward.
+        sparse_threshold: rotation error (rad) under which the sparse reward pays 0 instead of -1, in
+            (0, pi); default 0.1, upstream's ``rotation_threshold``. A smaller one (0.05) asks for precision.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -211,6 +214,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         terminate_on_drop: bool = True,
         dense_scale: float = 1.0,
         drop_fails: bool = False,
+        sparse_threshold: float = SPARSE_THRESHOLD,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -229,6 +233,13 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.drop_height = float(drop_height)
         self.terminate_on_drop = bool(terminate_on_drop)
         self.drop_fails = bool(drop_fails)
+        try:
+            thr = float(sparse_threshold)
+        except (TypeError, ValueError):
+            thr = float("nan")
+        if not 0.0 < thr < math.pi:
+            raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {sparse_threshold!r}")
+        self.sparse_threshold = thr
         self.default_goal_source = goal_source
         self.default_initial_angle = initial_angle
         self._goal_source: GoalSource | None = None
@@ -244,7 +255,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.render_mode = render_mode
         EzPickle.__init__(
             self, reward, max_steps, render_mode, width, height, camera, goal_source, initial_angle, dense_bonus,
-            drop_height, terminate_on_drop, dense_scale, drop_fails,
+            drop_height, terminate_on_drop, dense_scale, drop_fails, sparse_threshold,
         )
         self._t = 0
         self._angle = 0.0
@@ -275,7 +286,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
     @property
     def success_threshold(self) -> float:
         """Rotation error (rad) under which a goal counts as achieved for this reward."""
-        return DENSE_THRESHOLD if self.reward == "dense" else SPARSE_THRESHOLD
+        return DENSE_THRESHOLD if self.reward == "dense" else self.sparse_threshold
 
     @property
     def step_index(self) -> int:
@@ -308,7 +319,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         if self.drop_fails:
             d = np.where(ag[..., 2] < self.drop_height, np.pi, d)
         if self.reward == "sparse":
-            r = -(d >= SPARSE_THRESHOLD).astype(np.float64)
+            r = -(d >= self.sparse_threshold).astype(np.float64)
         else:
             r = -self.dense_scale * d + self.dense_bonus * (d < DENSE_THRESHOLD)
         return r if r.ndim else float(r)
@@ -318,7 +329,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         if self.drop_fails and z < self.drop_height:
             d = math.pi
         if self.reward == "sparse":
-            return -1.0 if d >= SPARSE_THRESHOLD else 0.0
+            return -1.0 if d >= self.sparse_threshold else 0.0
         return -self.dense_scale * d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
 
     def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> bool:
@@ -575,7 +586,8 @@ def make_env(
     """Create the telemanipulation environment (unwrapped, so ``set_goal`` and friends are at hand).
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
-    ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``).
+    ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``,
+    ``sparse_threshold``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

@@ -159,6 +159,11 @@ class TrainConfig:
     drop; without this (upstream's reward, what runs before this field used) a block lying still on the floor
     achieves every goal HER relabels from its pose, so after a drop the relabelled transitions earn 0 (sparse: success)
     for the rest of the episode, and dropping the block is a way to collect reward."""
+    sparse_threshold: float = 0.1
+    """Rotation error (rad) under which the sparse reward pays 0 instead of -1 (:class:`efold_lib.env.EfoldBlockEnv`
+    ``sparse_threshold``); 0.1 is upstream's and the paper's. The validation still records success at 0.1 and 0.05
+    rad whatever this is. A run resumed with another value re-scores the restored replay buffer's stored rewards
+    (:func:`rescore_replay_buffer`), so no transition keeps the old reward."""
     keep_buffer: bool = True
     """Write the replay buffer next to the checkpoint at the end of each stage (``replay_buffer.npz``, about
     1.3 kB per transition) and restore it on resume, so a staged run does not restart from an empty buffer."""
@@ -216,6 +221,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.target_clip not in TARGET_CLIPS:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
+        if not (isinstance(self.sparse_threshold, (int, float)) and 0.0 < float(self.sparse_threshold) < math.pi):
+            raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
         if not isinstance(self.drop_fails, bool):
             raise ValueError(f"drop_fails must be True or False, got {self.drop_fails!r}")
         if self.goal_stats not in GOAL_STATS:
@@ -447,9 +454,10 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
-    """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``)."""
+    """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``,
+    ``sparse_threshold``)."""
     return {"dense_scale": float(cfg.dense_scale), "dense_bonus": float(cfg.dense_bonus),
-            "drop_fails": bool(cfg.drop_fails)}
+            "drop_fails": bool(cfg.drop_fails), "sparse_threshold": float(cfg.sparse_threshold)}
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
@@ -725,6 +733,31 @@ def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
     return n
 
 
+REWARD_SETTINGS = ("reward", "dense_scale", "dense_bonus", "drop_fails", "sparse_threshold")
+"""The :class:`TrainConfig` fields that change the reward of a stored transition."""
+
+
+def rescore_replay_buffer(model: Any) -> int:
+    """Recompute the stored rewards of the model's replay buffer with its env's current ``compute_reward``.
+
+    HER recomputes the reward of every relabelled sample, but a real (not relabelled) sample is scored by the reward
+    stored when it was collected. After a resume that changes the reward (:data:`REWARD_SETTINGS`), this makes the
+    restored transitions score as new ones would: ``r = compute_reward(next achieved goal, desired goal)``, the
+    identity the env guarantees for every step. Returns how many stored rewards changed.
+    """
+    buf = model.replay_buffer
+    n = buf.buffer_size if buf.full else buf.pos
+    if n == 0:
+        return 0
+    ag = buf.next_observations["achieved_goal"][:n]
+    dg = buf.observations["desired_goal"][:n]
+    new = np.asarray(model.get_env().env_method("compute_reward", ag, dg, None, indices=[0])[0],
+                     dtype=buf.rewards.dtype).reshape(buf.rewards[:n].shape)
+    changed = int(np.count_nonzero(new != buf.rewards[:n]))
+    buf.rewards[:n] = new
+    return changed
+
+
 def restore(model: Any, venv: VecNormalize, payload: dict[str, Any]) -> dict[str, Any]:
     model.policy.load_state_dict(payload["policy"])
     if hasattr(model, "invalidate_numpy_actor"):
@@ -816,6 +849,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         saved_state = restore(model, venv, payload)
         state.update(saved_state)
         kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
+        if kept and any(k in changed for k in REWARD_SETTINGS):
+            print(f"note: the reward changed; {rescore_replay_buffer(model)} of the {kept} restored transitions' "
+                  "stored rewards re-scored")
         if "buffer_losses" not in saved_state:  # a checkpoint from before buffers were kept: every resume lost it
             state["buffer_losses"] = max(0, int(state.get("stages", 1)) - 1)
         if not kept:
@@ -1035,7 +1071,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
     ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
     reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
     normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
-    ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`)."""
+    ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
+    ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
@@ -1056,6 +1093,9 @@ def curve_name(cfg: dict[str, Any]) -> str:
         tail += "_her_gstats"
     if cfg.get("drop_fails", False):
         tail += "_dropfail"
+    thr = float(cfg.get("sparse_threshold", TrainConfig.sparse_threshold))
+    if cfg["reward"] == "sparse" and thr != TrainConfig.sparse_threshold:
+        tail += f"_thr{thr:g}"
     return f"{cfg['algo']}_{cfg['reward']}_seed{cfg['seed']}{tail}"
 
 

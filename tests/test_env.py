@@ -367,6 +367,27 @@ def test_with_drop_fails_a_block_on_the_floor_never_achieves_its_own_pose():
     assert rewards == {False: 0.0, True: -1.0}
 
 
+def test_sparse_threshold_moves_the_reward_edge_for_step_and_her_alike():
+    g = _pose(0.0)
+    near = _pose(0.07)  # between the two thresholds
+    strict = make_env("sparse", max_steps=20, sparse_threshold=0.05)
+    loose = make_env("sparse", max_steps=20)
+    assert loose.sparse_threshold == 0.1 and strict.success_threshold == 0.05
+    assert loose.compute_reward(near, g) == 0.0 and strict.compute_reward(near, g) == -1.0
+    np.testing.assert_array_equal(strict.compute_reward(np.stack([near, _pose(0.03)]), np.stack([g, g])), [-1.0, 0.0])
+    strict.reset(seed=3)
+    for _ in range(5):
+        desired = strict._get_obs()["desired_goal"].copy()
+        obs, r, _, _, info = strict.step(np.zeros(20))
+        assert r == strict.compute_reward(obs["achieved_goal"], desired, info)
+        assert info["is_success"] == float(info["rotation_error"] < 0.05)
+    for bad in (0.0, -0.1, math.pi, float("nan"), "x", None):
+        with pytest.raises(ValueError, match="sparse_threshold"):
+            make_env("sparse", sparse_threshold=bad)
+    for e in (strict, loose):
+        e.close()
+
+
 def test_render_without_antialiasing_gives_a_similar_frame():
     env = make_env("sparse", render_mode="rgb_array", width=64, height=64)
     env.reset(seed=0)

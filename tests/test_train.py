@@ -199,6 +199,45 @@ def test_critic_target_clip_follows_the_recipe_or_the_return_range():
         TrainConfig(target_clip="none").validate()
 
 
+def test_sparse_threshold_reaches_the_training_env_and_old_runs_keep_0_1():
+    assert TrainConfig.from_json({"reward": "sparse"}).sparse_threshold == 0.1
+    for bad in (0.0, 4.0, "0.05"):
+        with pytest.raises(ValueError, match="sparse_threshold"):
+            TrainConfig(sparse_threshold=bad).validate()
+    _, venv, _ = _model(reward="sparse", sparse_threshold=0.05)
+    assert venv.venv.envs[0].unwrapped.sparse_threshold == 0.05
+
+
+def test_rescoring_the_buffer_gives_every_stored_transition_the_new_reward():
+    from efold_lib.train import rescore_replay_buffer
+
+    _, venv, model = _model(reward="sparse", learning_starts=10_000)
+    model.learn(total_timesteps=300)  # collection only
+    buf, n = model.replay_buffer, model.replay_buffer.pos
+    ag, dg = buf.next_observations["achieved_goal"][:n], buf.observations["desired_goal"][:n]
+    base = venv.venv.envs[0].unwrapped
+    assert rescore_replay_buffer(model) == 0  # the same reward: nothing changes
+    old = buf.rewards[:n].copy()
+    base.sparse_threshold = 2.5  # much looser: many misses (random goals, random actions) become successes
+    changed = rescore_replay_buffer(model)
+    expected = base.compute_reward(ag, dg, None).reshape(old.shape)
+    np.testing.assert_array_equal(buf.rewards[:n], expected)
+    assert changed == int(np.count_nonzero(expected != old)) > 0
+    assert np.all(expected >= old)  # a looser threshold only turns -1 into 0
+    assert buf.rewards[n:].sum() == 0  # the empty part is left alone
+
+
+def test_a_resume_with_a_new_threshold_rescores_the_restored_buffer(tmp_path, capsys):
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "reward": "sparse", "eval_every": 2})
+    train(cfg, tmp_path, progress=False, max_minutes=0.0)
+    capsys.readouterr()
+    cfg.sparse_threshold = 0.5
+    assert train(cfg, tmp_path, progress=False).epochs == 2
+    out = capsys.readouterr().out
+    assert "sparse_threshold 0.1 -> 0.5" in out and "stored rewards re-scored" in out
+    assert json.loads((tmp_path / "config.json").read_text())["sparse_threshold"] == 0.5
+
+
 def test_curve_names_tell_the_variants_apart():
     from efold_lib.train import curve_name
 
@@ -221,6 +260,8 @@ def test_curve_names_tell_the_variants_apart():
     assert name(reward="sparse", human_goals=False, goal_stats="her") == "ddpg_sparse_seed0_upstream_goals_her_gstats"
     assert name(reward="sparse", goal_stats="her", drop_fails=True) == "ddpg_sparse_seed0_her_gstats_dropfail"
     assert curve_name(TrainConfig(reward="sparse").to_json()) == "ddpg_sparse_seed0_her_gstats_dropfail"  # defaults
+    assert name(reward="sparse", sparse_threshold=0.05) == "ddpg_sparse_seed0_thr0.05"
+    assert name(reward="dense", sparse_threshold=0.05) == "ddpg_dense_seed0_recipe_clip"  # a sparse-only setting
 
 
 def test_a_scaled_dense_run_trains_on_its_own_reward():
@@ -384,6 +425,11 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--drop-fails", "off", "--no-progress"]) == 0
     assert [c.drop_fails for c in seen] == [True, False]
     assert main(["train", "--out", str(tmp_path), "--drop-fails", "maybe"]) == 2
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--sparse-threshold", "0.05",
+                 "--no-progress"]) == 0
+    assert [c.sparse_threshold for c in seen] == [0.05]
+    assert main(["train", "--out", str(tmp_path), "--sparse-threshold", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
