@@ -87,8 +87,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                         "their gradients, so N workers act like a batch of 256*N); a resume may change it")
     p.add_argument("--keep-top", type=_nonneg_int, default=None,
                    help="keep the policies of this many best-validated epochs in top/ (default 5; 0: none)")
-    p.add_argument("--goals", choices=["human", "upstream"], default="human",
-                   help="training goals: human-like moving goals (the paper, default) or upstream's one held goal")
+    p.add_argument("--goals", choices=["human", "upstream", "mixed"], default="human",
+                   help="training goals: human-like moving goals (the paper, default), upstream's one held goal, or "
+                        "a mix of the two (--human-fraction)")
+    p.add_argument("--human-fraction", type=positive_float, default=None,
+                   help="with --goals mixed: the fraction of episodes with a human-like goal, in (0, 1] (default 0.5)")
     p.add_argument("--threads", type=_positive_int, default=1)
     p.add_argument("--envs", type=_positive_int, default=1,
                    help="environments per run, stepped in parallel processes (SubprocVecEnv); must divide 2")
@@ -128,13 +131,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for reward in args.reward:
         for seed in args.seed:
             cfg = TrainConfig(reward=reward, algo=args.algo, seed=seed, epochs=args.epochs, eval_every=args.eval_every,
-                              threads=args.threads, human_goals=args.goals == "human", n_envs=args.envs,
+                              threads=args.threads, human_goals=args.goals != "upstream", n_envs=args.envs,
                               keep_buffer=not args.no_keep_buffer, target_clip=args.target_clip,
                               goal_stats=args.goal_stats, drop_fails=args.drop_fails == "on")
             if args.cycles is not None:
                 cfg.cycles_per_epoch = args.cycles
             if args.val_trials is not None:
                 cfg.val_trials = cfg.val_standard_episodes = args.val_trials
+            if args.goals == "mixed":
+                cfg.human_fraction = 0.5 if args.human_fraction is None else args.human_fraction
+                if cfg.human_fraction > 1.0:
+                    raise CliError(f"--human-fraction must be in (0, 1], got {cfg.human_fraction:g}")
+            elif args.human_fraction is not None:
+                raise CliError("--human-fraction needs --goals mixed")
             if args.sparse_threshold is not None:
                 cfg.sparse_threshold = args.sparse_threshold
             if args.learning_starts is not None:

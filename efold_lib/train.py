@@ -173,6 +173,10 @@ class TrainConfig:
     instead of trusting the single noisy maximum of the training validation."""
     human_goals: bool = True
     """Draw each episode's goal trajectory from :class:`efold_lib.goals.HumanLike` (else upstream's held goal)."""
+    human_fraction: float = 1.0
+    """With ``human_goals``: the fraction of training episodes that get a human-like moving goal; the others get
+    upstream's one held goal (``train --goals mixed --human-fraction F``). 1.0 is the paper's curriculum. A mix keeps
+    the held-goal skill the validation measures while the moving goals teach tracking (the sinusoid protocol)."""
     human_max_speed: float = 2.0
     """Maximum goal speed of the human-like generator (rad/s)."""
     eval_every: int = 1
@@ -223,6 +227,8 @@ class TrainConfig:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
         if not (isinstance(self.sparse_threshold, (int, float)) and 0.0 < float(self.sparse_threshold) < math.pi):
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
+        if not (isinstance(self.human_fraction, (int, float)) and 0.0 <= float(self.human_fraction) <= 1.0):
+            raise ValueError(f"human_fraction must be a number in [0, 1], got {self.human_fraction!r}")
         if not isinstance(self.drop_fails, bool):
             raise ValueError(f"drop_fails must be True or False, got {self.drop_fails!r}")
         if self.goal_stats not in GOAL_STATS:
@@ -252,12 +258,16 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
 
     Each reset draws a :class:`efold_lib.goals.HumanLike` trajectory seeded from the
     environment's own generator (so a seeded run is reproducible) and a random
-    initial pose (upstream's uniform draw).
+    initial pose (upstream's uniform draw). With ``human_fraction < 1`` each episode
+    gets the moving goal with that probability (drawn from the same generator) and
+    upstream's held goal otherwise.
     """
 
-    def __init__(self, env: EfoldBlockEnv, human_goals: bool = True, max_speed: float = 2.0, clip_obs: float = 200.0):
+    def __init__(self, env: EfoldBlockEnv, human_goals: bool = True, max_speed: float = 2.0, clip_obs: float = 200.0,
+                 human_fraction: float = 1.0):
         super().__init__(env)
         self.human_goals = human_goals
+        self.human_fraction = float(human_fraction)
         self.max_speed = max_speed
         self.clip_obs = clip_obs
 
@@ -275,6 +285,10 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
         if self.human_goals and "goal_source" not in options:
             if seed is not None:
                 base.reset(seed=seed)  # seed the generator first
+                seed = None
+            if self.human_fraction < 1.0 and not base.np_random.random() < self.human_fraction:
+                obs, info = self.env.reset(options=options)  # upstream's held goal this episode
+                return self._clip(obs), info
             horizon = (base.max_steps or 1000) + 1
             goal_seed = int(base.np_random.integers(2**31 - 1))
             options["goal_source"] = goals_mod.HumanLike(goal_seed, horizon=horizon, max_speed=self.max_speed)
@@ -437,7 +451,7 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     def thunk() -> gymnasium.Env:
         env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False,
                        **reward_kwargs(cfg))
-        return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs)
+        return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction)
 
     if cfg.n_envs > 1:
         from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -1072,8 +1086,12 @@ def curve_name(cfg: dict[str, Any]) -> str:
     reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
     normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
     ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
-    ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``)."""
+    ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``), and ``_mixed_goals<F>``
+    when only a fraction F of the episodes get human-like goals (:attr:`TrainConfig.human_fraction`)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
+    frac = float(cfg.get("human_fraction", 1.0))
+    if cfg.get("human_goals", True) and frac < 1.0:
+        tail += f"_mixed_goals{frac:g}"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
     lr = float(cfg.get("learning_rate", TrainConfig.learning_rate))

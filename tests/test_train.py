@@ -238,6 +238,30 @@ def test_a_resume_with_a_new_threshold_rescores_the_restored_buffer(tmp_path, ca
     assert json.loads((tmp_path / "config.json").read_text())["sparse_threshold"] == 0.5
 
 
+def test_mixed_goals_give_the_human_like_goal_to_the_asked_fraction_of_episodes():
+    def moving_fraction(frac, episodes=40):
+        cfg = TrainConfig(reward="sparse", human_fraction=frac, episode_steps=100)
+        env = make_vec_env(cfg).venv.envs[0]
+        env.reset(seed=1)
+        moving = []
+        for _ in range(episodes):
+            goals = []
+            for _ in range(100):
+                *_, info = env.step(np.zeros(20))
+                goals.append(info["goal_angle"])
+            moving.append(np.ptp(goals) > 1e-9)
+            env.reset()
+        return float(np.mean(moving))
+
+    assert moving_fraction(0.0) == 0.0  # upstream's held goal in every episode
+    assert moving_fraction(1.0) > 0.85  # the paper's curriculum (a human-like goal can hold still for 100 steps)
+    assert 0.25 < moving_fraction(0.5) < 0.75
+    assert TrainConfig.from_json({"reward": "sparse"}).human_fraction == 1.0
+    for bad in (-0.1, 1.5, "half"):
+        with pytest.raises(ValueError, match="human_fraction"):
+            TrainConfig(human_fraction=bad).validate()
+
+
 def test_curve_names_tell_the_variants_apart():
     from efold_lib.train import curve_name
 
@@ -261,6 +285,8 @@ def test_curve_names_tell_the_variants_apart():
     assert name(reward="sparse", goal_stats="her", drop_fails=True) == "ddpg_sparse_seed0_her_gstats_dropfail"
     assert curve_name(TrainConfig(reward="sparse").to_json()) == "ddpg_sparse_seed0_her_gstats_dropfail"  # defaults
     assert name(reward="sparse", sparse_threshold=0.05) == "ddpg_sparse_seed0_thr0.05"
+    assert name(reward="sparse", human_fraction=0.5) == "ddpg_sparse_seed0_mixed_goals0.5"
+    assert name(reward="sparse", human_fraction=0.5, human_goals=False) == "ddpg_sparse_seed0_upstream_goals"
     assert name(reward="dense", sparse_threshold=0.05) == "ddpg_dense_seed0_recipe_clip"  # a sparse-only setting
 
 
@@ -430,6 +456,13 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
                  "--no-progress"]) == 0
     assert [c.sparse_threshold for c in seen] == [0.05]
     assert main(["train", "--out", str(tmp_path), "--sparse-threshold", "0"]) == 2
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--no-progress"]) == 0
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--human-fraction",
+                 "0.25", "--no-progress"]) == 0
+    assert [(c.human_goals, c.human_fraction) for c in seen] == [(True, 0.5), (True, 0.25)]
+    assert main(["train", "--out", str(tmp_path), "--goals", "mixed", "--human-fraction", "2"]) == 2
+    assert main(["train", "--out", str(tmp_path), "--human-fraction", "0.5"]) == 2  # needs --goals mixed
     assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
