@@ -313,8 +313,8 @@ PROTOCOLS: tuple[str, ...] = ("sinusoid", "step", "validation", "standard")
 DEFAULT_TRIALS: dict[str, int] = {
     "sinusoid": SINUSOID_TRIALS, "step": STEP_TRIALS, "validation": VALIDATION_TRIALS, "standard": STANDARD_TRIALS,
 }
-TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best")
-"""Policies of the shipped tables (``best`` when it exists)."""
+TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best", "mixed")
+"""Policies of the shipped tables (``best`` and ``mixed`` when they exist)."""
 
 PAPER_TABLE_II: dict[str, dict[tuple[float, float], dict[str, float]]] = {
     "dense": {
