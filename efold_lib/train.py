@@ -286,13 +286,12 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
             if seed is not None:
                 base.reset(seed=seed)  # seed the generator first
                 seed = None
-            if self.human_fraction < 1.0 and not base.np_random.random() < self.human_fraction:
-                obs, info = self.env.reset(options=options)  # upstream's held goal this episode
-                return self._clip(obs), info
-            horizon = (base.max_steps or 1000) + 1
-            goal_seed = int(base.np_random.integers(2**31 - 1))
-            options["goal_source"] = goals_mod.HumanLike(goal_seed, horizon=horizon, max_speed=self.max_speed)
-            seed = None
+            # the fraction's draw only when there is a mix, so runs at 1.0 keep their random stream
+            if self.human_fraction >= 1.0 or base.np_random.random() < self.human_fraction:
+                horizon = (base.max_steps or 1000) + 1
+                goal_seed = int(base.np_random.integers(2**31 - 1))
+                options["goal_source"] = goals_mod.HumanLike(goal_seed, horizon=horizon, max_speed=self.max_speed)
+            # otherwise: upstream's held goal this episode
         obs, info = self.env.reset(seed=seed, options=options)
         return self._clip(obs), info
 
