@@ -746,15 +746,11 @@ def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
     return n
 
 
-REWARD_SETTINGS = ("reward", "dense_scale", "dense_bonus", "drop_fails", "sparse_threshold")
-"""The :class:`TrainConfig` fields that change the reward of a stored transition."""
-
-
 def rescore_replay_buffer(model: Any) -> int:
     """Recompute the stored rewards of the model's replay buffer with its env's current ``compute_reward``.
 
     HER recomputes the reward of every relabelled sample, but a real (not relabelled) sample is scored by the reward
-    stored when it was collected. After a resume that changes the reward (:data:`REWARD_SETTINGS`), this makes the
+    stored when it was collected. After a resume that changes the reward (:func:`reward_kwargs`), this makes the
     restored transitions score as new ones would: ``r = compute_reward(next achieved goal, desired goal)``, the
     identity the env guarantees for every step. Returns how many stored rewards changed.
     """
@@ -862,7 +858,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         saved_state = restore(model, venv, payload)
         state.update(saved_state)
         kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
-        if kept and any(k in changed for k in REWARD_SETTINGS):
+        if kept and reward_kwargs(saved_cfg) != reward_kwargs(cfg):
             print(f"note: the reward changed; {rescore_replay_buffer(model)} of the {kept} restored transitions' "
                   "stored rewards re-scored")
         if "buffer_losses" not in saved_state:  # a checkpoint from before buffers were kept: every resume lost it
