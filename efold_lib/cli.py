@@ -92,6 +92,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                         "a mix of the two (--human-fraction)")
     p.add_argument("--human-fraction", type=positive_float, default=None,
                    help="with --goals mixed: the fraction of episodes with a human-like goal, in (0, 1] (default 0.5)")
+    p.add_argument("--human-max-speed", type=positive_float, default=None,
+                   help="top speed of the human-like goals in rad/s (default 2.0; the metrics' fastest sinusoid moves "
+                        "at 2.5); not with --goals upstream")
     p.add_argument("--threads", type=_positive_int, default=1)
     p.add_argument("--envs", type=_positive_int, default=1,
                    help="environments per run, stepped in parallel processes (SubprocVecEnv); must divide 2")
@@ -144,6 +147,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                     raise CliError(f"--human-fraction must be in (0, 1], got {cfg.human_fraction:g}")
             elif args.human_fraction is not None:
                 raise CliError("--human-fraction needs --goals mixed")
+            if args.human_max_speed is not None:
+                if args.goals == "upstream":
+                    raise CliError("--human-max-speed needs --goals human or mixed (upstream's goal does not move)")
+                cfg.human_max_speed = args.human_max_speed
             if args.sparse_threshold is not None:
                 cfg.sparse_threshold = args.sparse_threshold
             if args.learning_starts is not None:

@@ -178,7 +178,9 @@ class TrainConfig:
     upstream's one held goal (``train --goals mixed --human-fraction F``). 1.0 is the paper's curriculum. A mix keeps
     the held-goal skill the validation measures while the moving goals teach tracking (the sinusoid protocol)."""
     human_max_speed: float = 2.0
-    """Maximum goal speed of the human-like generator (rad/s)."""
+    """Maximum goal speed of the human-like generator (rad/s; ``train --human-max-speed``). The default 2.0 is below
+    the fastest sinusoid of the metrics protocol, ``alpha * omega * 25 Hz`` = 2.5 rad/s at (1 rad, 0.1 rad/step), so a
+    policy trained at 2.0 never saw a goal that fast; 3.0 covers every protocol condition."""
     eval_every: int = 1
     """Run the validation every this many epochs (the paper: 1)."""
     val_trials: int = 50
@@ -229,6 +231,9 @@ class TrainConfig:
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
         if not (isinstance(self.human_fraction, (int, float)) and 0.0 <= float(self.human_fraction) <= 1.0):
             raise ValueError(f"human_fraction must be a number in [0, 1], got {self.human_fraction!r}")
+        if not (isinstance(self.human_max_speed, (int, float)) and not isinstance(self.human_max_speed, bool)
+                and math.isfinite(self.human_max_speed) and 0.0 < float(self.human_max_speed) <= 20.0):
+            raise ValueError(f"human_max_speed must be a number in (0, 20] rad/s, got {self.human_max_speed!r}")
         if not isinstance(self.drop_fails, bool):
             raise ValueError(f"drop_fails must be True or False, got {self.drop_fails!r}")
         if self.goal_stats not in GOAL_STATS:
@@ -1082,11 +1087,15 @@ def curve_name(cfg: dict[str, Any]) -> str:
     normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
     ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
     ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``), and ``_mixed_goals<F>``
-    when only a fraction F of the episodes get human-like goals (:attr:`TrainConfig.human_fraction`)."""
+    when only a fraction F of the episodes get human-like goals (:attr:`TrainConfig.human_fraction`), and
+    ``_vmax<v>`` when those goals move faster or slower than the default 2 rad/s (:attr:`TrainConfig.human_max_speed`)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     frac = float(cfg.get("human_fraction", 1.0))
     if cfg.get("human_goals", True) and frac < 1.0:
         tail += f"_mixed_goals{frac:g}"
+    vmax = float(cfg.get("human_max_speed", TrainConfig.human_max_speed))
+    if cfg.get("human_goals", True) and vmax != TrainConfig.human_max_speed:
+        tail += f"_vmax{vmax:g}"
     if cfg["reward"] == "dense" and cfg.get("target_clip", "reward_range") == "recipe":
         tail += "_recipe_clip"
     lr = float(cfg.get("learning_rate", TrainConfig.learning_rate))

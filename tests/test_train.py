@@ -262,6 +262,29 @@ def test_mixed_goals_give_the_human_like_goal_to_the_asked_fraction_of_episodes(
             TrainConfig(human_fraction=bad).validate()
 
 
+def test_human_max_speed_bounds_the_training_goals_speed():
+    def top_speed(vmax, episodes=30):
+        cfg = TrainConfig(reward="sparse", human_max_speed=vmax, episode_steps=100)
+        env = make_vec_env(cfg).venv.envs[0]
+        env.reset(seed=3)
+        fastest = 0.0
+        for _ in range(episodes):
+            goals = []
+            for _ in range(100):
+                *_, info = env.step(np.zeros(20))
+                goals.append(info["goal_angle"])
+            fastest = max(fastest, float(np.max(np.abs(np.diff(np.unwrap(goals))))) * 25.0)
+            env.reset()
+        return fastest
+
+    slow, fast = top_speed(2.0), top_speed(3.0)
+    assert slow <= 2.0 + 1e-6 and fast <= 3.0 + 1e-6
+    assert fast > 2.5  # the fast curriculum reaches the metrics' fastest sinusoid (2.5 rad/s), the default cannot
+    for bad in (0.0, -1.0, float("nan"), float("inf"), 25.0, "fast", True):
+        with pytest.raises(ValueError, match="human_max_speed"):
+            TrainConfig(human_max_speed=bad).validate()
+
+
 def test_curve_names_tell_the_variants_apart():
     from efold_lib.train import curve_name
 
@@ -288,6 +311,8 @@ def test_curve_names_tell_the_variants_apart():
     assert name(reward="sparse", human_fraction=0.5) == "ddpg_sparse_seed0_mixed_goals0.5"
     assert name(reward="sparse", human_fraction=0.5, human_goals=False) == "ddpg_sparse_seed0_upstream_goals"
     assert name(reward="dense", sparse_threshold=0.05) == "ddpg_dense_seed0_recipe_clip"  # a sparse-only setting
+    assert name(reward="sparse", human_fraction=0.5, human_max_speed=3.0) == "ddpg_sparse_seed0_mixed_goals0.5_vmax3"
+    assert name(reward="sparse", human_goals=False, human_max_speed=3.0) == "ddpg_sparse_seed0_upstream_goals"
 
 
 def test_a_scaled_dense_run_trains_on_its_own_reward():
@@ -463,6 +488,13 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert [(c.human_goals, c.human_fraction) for c in seen] == [(True, 0.5), (True, 0.25)]
     assert main(["train", "--out", str(tmp_path), "--goals", "mixed", "--human-fraction", "2"]) == 2
     assert main(["train", "--out", str(tmp_path), "--human-fraction", "0.5"]) == 2  # needs --goals mixed
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--human-max-speed", "3",
+                 "--no-progress"]) == 0
+    assert [c.human_max_speed for c in seen] == [3.0]
+    assert main(["train", "--out", str(tmp_path), "--goals", "upstream", "--human-max-speed", "3"]) == 2
+    for bad in ("0", "-1", "nan", "fast"):
+        assert main(["train", "--out", str(tmp_path), "--human-max-speed", bad]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-scale", "0"]) == 2
     assert main(["train", "--out", str(tmp_path), "--dense-bonus", "nan"]) == 2
 
