@@ -53,6 +53,8 @@ CLI_BAD = [
     ["teleop", "--source", "csv", "--csv", "{tmp}/missing.csv"],
     ["teleop", "--policy", "{tmp}/evil.pt"],
     ["teleop-table", "--tests", "None"],
+    ["teleop", "--lead", "-0.1"],
+    ["teleop-table", "--lead", "nan"],
     ["pong", "--ball-speed", "nan"],
     ["pong", "--paddle-size", "2"],
     ["pong", "--deadband", "nan"],

@@ -269,6 +269,47 @@ def test_goal_rate_limit():
     assert s.limited_steps == 12
 
 
+def test_command_prediction_leads_a_ramp_by_its_velocity_and_is_off_by_default():
+    v = 1.2  # rad/s
+    plain, lead = SafetyLayer(max_rate=None, blend_s=0.0), SafetyLayer(max_rate=None, blend_s=0.0, lead_s=0.16)
+    outs = [(plain.update(v * k * DT, k * DT, 0.0), lead.update(v * k * DT, k * DT, 0.0)) for k in range(20)]
+    assert all(p.lead == 0.0 and p.goal == pytest.approx(v * k * DT) for k, (p, _) in enumerate(outs))
+    assert outs[0][1].lead == 0.0  # one command: no velocity yet
+    for k, (_, o) in enumerate(outs[5:], start=5):
+        assert o.lead == pytest.approx(v * 0.16) and o.goal == pytest.approx(v * k * DT + v * 0.16)
+    # a held command: the prediction dies out as the line through the last commands flattens
+    still = [lead.update(v * 19 * DT, (20 + k) * DT, 0.0) for k in range(6)]
+    assert still[-1].lead == pytest.approx(0.0, abs=1e-12) and still[-1].goal == pytest.approx(v * 19 * DT)
+    # the cap and the rate limit still hold
+    capped = SafetyLayer(max_rate=None, blend_s=0.0, lead_s=1.0, max_lead=0.3)
+    assert [capped.update(2.0 * k * DT, k * DT, 0.0).lead for k in range(6)][-1] == pytest.approx(0.3)
+    limited = SafetyLayer(max_rate=2.0, blend_s=0.0, lead_s=0.5)
+    goals = [limited.update(1.9 * k * DT, k * DT, 0.0).goal for k in range(30)]
+    assert np.abs(np.diff(goals)).max() <= 2.0 * DT + 1e-12
+
+
+def test_command_prediction_is_off_in_hold_and_restarts_after_it():
+    s = SafetyLayer(max_rate=None, blend_s=0.0, lead_s=0.2)
+    for k in range(10):
+        o = s.update(1.0 * k * DT, k * DT, 0.0)
+    assert o.lead == pytest.approx(0.2)
+    held = [s.update(None, (10 + k) * DT, 0.3, fresh=False) for k in range(5)]
+    assert [h.hold for h in held] == [False, False, True, True, True]  # HOLD after 0.12 s without fresh data
+    assert held[0].lead == pytest.approx(0.2)  # a missed reading keeps the prediction until HOLD
+    assert all(h.lead == 0.0 for h in held[2:])
+    back = s.update(2.0, 15 * DT, 0.3)  # fresh data, far from the old ramp: no velocity across the gap
+    assert not back.hold and back.lead == 0.0
+    assert s.update(2.0, 16 * DT, 0.3).lead == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("bad", [dict(lead_s=-0.1), dict(lead_s=math.nan), dict(lead_s="0.1"),
+                                 dict(lead_window=1), dict(lead_window=2.5), dict(lead_window=True),
+                                 dict(max_lead=-1.0), dict(max_lead=math.inf)])
+def test_command_prediction_settings_are_checked(bad):
+    with pytest.raises(ValueError, match="lead"):
+        SafetyLayer(**bad)
+
+
 def test_bumpless_source_switch():
     a, b = SimpleNamespace(value=1.0), SimpleNamespace(value=-0.5)
     fake = FakeEnv()
@@ -510,6 +551,26 @@ def test_cli_csv_replay_writes_the_measurements(tmp_path: Path, capsys):
         assert key in m
     assert m["steps"] == 50 and m["source"] == "csv"
     assert json.loads(capsys.readouterr().out)["steps"] == 50
+
+
+def test_cli_lead_runs_the_goal_ahead_of_a_replayed_ramp(tmp_path: Path, capsys):
+    from efold_lib import goals
+    from efold_lib.cli import main
+    from efold_lib.teleop.measure import table_iv_path
+
+    csv = tmp_path / "ramp.csv"
+    goals.save_csv(csv, np.arange(80) * 0.04, n=80)  # 1 rad/s
+    logs = {}
+    for lead in ("0", "0.2"):
+        log = tmp_path / f"l{lead}.jsonl"
+        assert main(["teleop", "--source", "csv", "--csv", str(csv), "--policy", "zero", "--fast", "--seconds", "2",
+                     "--lead", lead, "--log", str(log)]) == 0
+        logs[lead] = load_run_log(log)
+    capsys.readouterr()
+    ahead = np.asarray(logs["0.2"]["goal"]) - np.asarray(logs["0"]["goal"])
+    assert np.allclose(ahead[30:], 0.2, atol=1e-6)  # past the start blend: 0.2 s x 1 rad/s ahead
+    assert table_iv_path(0.0).name == "table4_telemanipulation.json"
+    assert table_iv_path(0.16).name == "table4_telemanipulation_lead0.16.json"
 
 
 # ---------------------------------------------------------------------------- app

@@ -18,6 +18,16 @@ def _positive_float(text: str) -> float:
     return positive_float(text)
 
 
+def _nonneg_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return x
+
+
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     from efold_lib.cli import int_at_least
 
@@ -36,6 +46,9 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     pace.add_argument("--fast", dest="realtime", action="store_false", help="run as fast as possible (no sleeping)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the stand-in operator and sensors")
     p.add_argument("--max-rate", type=_positive_float, default=3.0, help="goal-rate limit (rad/s)")
+    p.add_argument("--lead", type=_nonneg_float, default=0.0,
+                   help="command prediction: the goal leads the operator's command by S seconds along its velocity "
+                        "(default 0: off; see SafetyConfig.lead_s)")
     p.add_argument("--keep-seconds", type=_positive_float, default=600.0,
                    help="metrics cover the newest S seconds of records (memory stays bounded; default 600)")
     p.add_argument("--json", type=Path, default=None, help="write the measurements to this JSON file")
@@ -47,7 +60,11 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--sensors", nargs="+", choices=("imu", "camera", "script"), default=["imu", "camera"])
     q.add_argument("--policies", nargs="+", default=["dense", "sparse", "efold-authors"])
     q.add_argument("--seed", type=int_at_least(0), default=0)
-    q.add_argument("--out", type=Path, default=None, help="JSON file (default data/results/table4_telemanipulation.json)")
+    q.add_argument("--lead", type=_nonneg_float, default=0.0,
+                   help="command prediction lead (s) of the safety layer in every test (default 0: off)")
+    q.add_argument("--out", type=Path, default=None,
+                   help="JSON file (default data/results/table4_telemanipulation.json, "
+                        "table4_telemanipulation_lead<S>.json with --lead)")
     q.set_defaults(func=_cmd_table)
 
 
@@ -69,7 +86,7 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
     try:
         m = run_session(args.source, policy, seconds=args.seconds, seed=args.seed, realtime=args.realtime,
                         csv=args.csv, log=args.log, device=args.device,
-                        safety=SafetyLayer(max_rate=args.max_rate),
+                        safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead),
                         max_records=max(1, int(round(args.keep_seconds / 0.04))))
     except SourceError as exc:
         raise CliError(str(exc)) from None
@@ -99,16 +116,17 @@ def _round(x: Any) -> Any:
 def _cmd_table(args: argparse.Namespace) -> int:
     from efold_lib.cli import CliError
     from efold_lib.policies import PolicyLoadError
-    from efold_lib.teleop.measure import TABLE_IV_DEFAULT, table_iv
+    from efold_lib.teleop.measure import table_iv, table_iv_path
 
     try:
         res = table_iv(tests=args.tests, seconds=args.seconds, sensors=args.sensors, policies=args.policies,
-                       seed=args.seed, out=args.out or TABLE_IV_DEFAULT,
+                       seed=args.seed, out=args.out or table_iv_path(args.lead), lead_s=args.lead,
                        progress=lambda s: print(s, file=sys.stderr, flush=True))
     except PolicyLoadError as exc:
         raise CliError(str(exc).splitlines()[0]) from None
     for key, cell in res["cells"].items():
         print(f"{key:24s} mse {cell['mse']['mean']:.4f} +- {cell['mse']['std']:.4f} rad^2  "
+              f"vs operator {cell['mse_operator']['mean']:.4f}  "
               f"sat {cell['saturation_pct']['mean']:.2f} %  drops {cell['drops']}/{args.tests}  "
               f"lag {cell['latency_s']['mean']:.3f} s  p99 {cell['loop_ms_p99']['mean']:.2f} ms")
     for name, why in res["missing_policies"].items():

@@ -29,9 +29,15 @@ from efold_lib.teleop.runlog import RunLog
 from efold_lib.teleop.safety import SafetyLayer
 from efold_lib.teleop.sources import make_source
 
-__all__ = ["TABLE_IV_DEFAULT", "run_session", "table_iv", "write_json"]
+__all__ = ["TABLE_IV_DEFAULT", "run_session", "table_iv", "table_iv_path", "write_json"]
 
 TABLE_IV_DEFAULT = RESULTS_DIR / "table4_telemanipulation.json"
+
+
+def table_iv_path(lead_s: float = 0.0) -> Path:
+    """Where :func:`table_iv` writes by default: ``table4_telemanipulation.json``, or with a command prediction
+    ``table4_telemanipulation_lead<S>.json`` (``_lead0.16``)."""
+    return TABLE_IV_DEFAULT if not lead_s else RESULTS_DIR / f"table4_telemanipulation_lead{float(lead_s):g}.json"
 TABLE_METRICS = ("mse", "mse_operator", "saturation_pct", "latency_steps", "latency_s", "loop_ms_p50", "loop_ms_p99",
                  "overruns", "hold_events")
 
@@ -119,6 +125,7 @@ def table_iv(
     progress: Callable[[str], None] | None = None,
     keep_traces: bool = False,
     skip_missing: bool = True,
+    lead_s: float = 0.0,
 ) -> dict[str, Any]:
     """The paper's Table IV (telemanipulation part) measured with the stand-in operator.
 
@@ -127,8 +134,11 @@ def table_iv(
     ``None``) ``{"cells": {"<sensor>/<policy>": {"mse": {mean, std, n}, ..., "drop_rate", "drops", "tests": [...]}},
     "config": ..., "machine": ...}``. ``keep_traces`` adds each test's goal/angle/true-angle arrays (for plots).
     ``skip_missing``: a policy that does not load (``dense``/``sparse`` before they are trained) is listed under
-    ``"missing_policies"`` with the reason instead of failing the table.
+    ``"missing_policies"`` with the reason instead of failing the table. ``lead_s``: the safety layer's command
+    prediction (:attr:`SafetyConfig.lead_s`; 0, the default, is off); with a lead the goal sent runs ahead of the
+    operator, so ``mse_operator`` (block vs the operator's true angle) is the number to compare.
     """
+    SafetyLayer(lead_s=lead_s)  # a bad lead fails here, before any policy loads
     from efold_lib.env import make_env
     from efold_lib.policies import PolicyLoadError
 
@@ -154,7 +164,7 @@ def table_iv(
                 for i in range(int(tests)):
                     op = StandInOperator(seed=seed + i)
                     src = make_source(sensor, op, seed=seed + i)
-                    loop = TeleopLoop(pol, src, env=env, seed=seed + i)
+                    loop = TeleopLoop(pol, src, env=env, seed=seed + i, safety=SafetyLayer(lead_s=lead_s))
                     m = loop.run(seconds, realtime=False)
                     m.update({"policy": pol_name, "seed": seed + i})
                     runs.append(m)
@@ -174,6 +184,7 @@ def table_iv(
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "config": {"tests": int(tests), "seconds": float(seconds), "sensors": list(sensors),
                    "policies": list(policies), "seed": int(seed), "mode": "fast (no real-time pacing)",
+                   "lead_s": float(lead_s),
                    "units": {"mse": "rad^2 (block vs goal sent)", "mse_operator": "rad^2 (block vs operator's true angle)",
                              "saturation_pct": "% of actuator-steps with |a| >= 0.99",
                              "latency_steps": "steps of phase lag (positive = block behind goal)",

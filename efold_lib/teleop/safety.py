@@ -15,6 +15,11 @@ refuses discontinuous or non-finite ones), for one z angle:
 * **bumpless transfer**: after a source switch and when HOLD ends, the goal starts where it
   was and blends into the new command over ``blend_s`` seconds (the command's branch is
   chosen nearest the goal, so the blend is never longer than pi);
+* **command prediction** (opt-in, ``lead_s > 0``): the goal leads the command by ``lead_s`` seconds along its
+  velocity, a least-squares line through the last ``lead_window`` fresh commands, the lead capped at ``max_lead``
+  rad. It offsets the policy's own lag behind a moving goal (a lead compensator, as predictive displays and
+  command predictors do for delayed teleoperation); it is off during HOLD, the bumpless blend and an e-stop, and
+  the rate limit still bounds the goal sent;
 * **emergency stop**: :meth:`SafetyLayer.estop` freezes the goal at the block's angle and
   latches; every later :meth:`SafetyLayer.update` reports ``estop`` until :meth:`SafetyLayer.reset`.
 
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,9 +84,18 @@ class SafetyConfig:
     """Duration (s) of the bumpless blend after a source switch or the end of a HOLD (0: none)."""
     dt: float = DT
     """Control period (s): one :meth:`SafetyLayer.update` per period."""
+    lead_s: float = 0.0
+    """Command prediction: the goal leads the command by this many seconds along its estimated velocity (0: off)."""
+    lead_window: int = 4
+    """Fresh commands in the least-squares line that estimates the command's velocity (>= 2)."""
+    max_lead: float = 0.5
+    """Cap of the prediction's offset from the command (rad)."""
 
     def __post_init__(self) -> None:
-        for name in ("max_abs", "stale_after", "blend_s", "dt"):
+        if isinstance(self.lead_window, bool) or not isinstance(self.lead_window, numbers.Integral) \
+                or self.lead_window < 2:
+            raise ValueError(f"SafetyConfig.lead_window must be an integer >= 2, got {self.lead_window!r}")
+        for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead"):
             v = getattr(self, name)
             if not isinstance(v, numbers.Real) or not math.isfinite(float(v)) or float(v) < 0:
                 raise ValueError(f"SafetyConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -118,6 +133,8 @@ class SafetyOutput:
     """The rate limit cut this step's goal change."""
     events: list[str] = field(default_factory=list)
     """Events of this update: ``reject: ...``, ``hold``, ``resume``, ``switch: a -> b``, ``estop``."""
+    lead: float = 0.0
+    """The command prediction's offset in this goal (rad; 0 when ``lead_s`` is 0 or the prediction is off)."""
 
 
 class SafetyLayer:
@@ -156,6 +173,7 @@ class SafetyLayer:
         self._offset = 0.0  # bumpless-transfer offset: goal - command, decaying to 0
         self._offset_rate = 0.0  # rad per update of that decay
         self._transfer_pending = True  # next fresh command: choose its branch nearest the goal
+        self._recent: deque[tuple[float, float]] = deque(maxlen=int(self.config.lead_window))  # (t, command)
         self._started = False  # the first fresh data has arrived
         self.rejected = 0
         self.hold_events = 0
@@ -185,6 +203,7 @@ class SafetyLayer:
                 self._event(ev, t, f"switch: {self.source} -> {name}")
             self.source = name
             self._cmd = None  # a new source has its own frame
+            self._recent.clear()
             self._transfer_pending = True
         return ev
 
@@ -244,6 +263,7 @@ class SafetyLayer:
                 if here is not None:
                     self.goal = here
                 self._transfer_pending = True
+            self._recent.clear()
             if not self._started:  # no data yet: the goal follows the block (HOLD = where the block is)
                 here, _ = validate_command(block_angle, math.inf)
                 if here is not None:
@@ -268,17 +288,35 @@ class SafetyLayer:
             self._offset = self.goal - cmd
             n = cfg.blend_s / cfg.dt
             self._offset_rate = abs(self._offset) / n if n >= 1 else math.inf
+            self._recent.clear()
         if self._offset:
             step = min(abs(self._offset), self._offset_rate)
             self._offset -= math.copysign(step, self._offset)
-        target = cmd + self._offset
+        lead = 0.0
+        if cfg.lead_s > 0:
+            if is_fresh:
+                self._recent.append((t, cmd))
+            if self._offset:  # blending in: no prediction until the goal has joined the command
+                self._recent.clear()
+            elif len(self._recent) >= 2:
+                lead = max(-cfg.max_lead, min(cfg.max_lead, self._velocity() * cfg.lead_s))
+        target = cmd + self._offset + lead
         delta = target - self.goal
         limited = abs(delta) > cfg.max_step
         if limited:
             delta = math.copysign(cfg.max_step, delta)
             self.limited_steps += 1
         self.goal += delta
-        return SafetyOutput(self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev)
+        return SafetyOutput(self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev,
+                            lead)
+
+    def _velocity(self) -> float:
+        """Least-squares slope (rad/s) of the recent fresh commands (at least two)."""
+        t = np.fromiter((p[0] for p in self._recent), dtype=np.float64)
+        x = np.fromiter((p[1] for p in self._recent), dtype=np.float64)
+        t -= t.mean()
+        den = float(t @ t)
+        return float(t @ (x - x.mean()) / den) if den > 0 else 0.0
 
     def summary(self) -> dict[str, Any]:
         """Counters as a dict: ``rejected``, ``hold_events``, ``switches``, ``limited_steps``, ``estops``, ``hold``,
