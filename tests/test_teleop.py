@@ -598,6 +598,9 @@ def test_app_runs_as_an_asyncio_task_driven_by_the_stand_in():
     assert "E-STOP" in app.status.value and app.chart_image.value[:4] == b"\x89PNG"
     app.reset_button.click()
     assert not app.loop.estopped and app.loop.records == []
+    assert app.loop.safety.config.lead_s == 0.0
+    app.lead_slider.value = 0.2  # the command prediction from the widget
+    assert app.loop.safety.config.lead_s == pytest.approx(0.2)
     app.close()
     chart = StripChart(seconds=2.0, width=100, height=40)
     for k in range(80):

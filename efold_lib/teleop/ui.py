@@ -230,8 +230,13 @@ class TeleopApp:
         self.estop_button.on_click(lambda _: self._safe(self.estop))
         self.reset_button.on_click(lambda _: self._safe(self.reset))
         self.dropdown.observe(self._on_source, names="value")
+        lead0 = safety.config.lead_s if safety is not None else 0.0
+        self.lead_slider = W.FloatSlider(value=min(max(lead0, 0.0), 0.4), min=0.0, max=0.4, step=0.02,
+                                         description="lead (s)", readout_format=".2f",
+                                         style={"description_width": "100px"})
+        self.lead_slider.observe(self._on_lead, names="value")
         self.widget = W.VBox([
-            W.HBox([self.slider, self.dropdown]),
+            W.HBox([self.slider, self.dropdown, self.lead_slider]),
             W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button]),
             W.HBox([self.image, W.VBox([self.chart_image, self.legend])]),
             self.status,
@@ -256,6 +261,12 @@ class TeleopApp:
         self._show_frame()
         self._update_chart()
         self._update_status()
+
+    def _on_lead(self, change: dict[str, Any]) -> None:
+        """The lead slider: the safety layer's command prediction (:attr:`SafetyConfig.lead_s`), 0 = off."""
+        v = float(change["new"])
+        if math.isfinite(v) and 0.0 <= v <= 1.0:
+            self.loop.safety.config.lead_s = v
 
     def _safe(self, action: Any) -> None:
         """Run a button's action; an error goes to the status line, not into the widget's log."""
