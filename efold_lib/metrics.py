@@ -64,6 +64,7 @@ __all__ = [
     "dominant_frequency",
     "energy_per_100_steps",
     "latency_seconds",
+    "motion_error_split",
     "latency_steps",
     "overshoot_pct",
     "peak_time",
@@ -129,6 +130,31 @@ def wrapped_mse(angle: ArrayLike, goal: ArrayLike) -> FloatArray:
         raise ValueError("wrapped_mse needs a step axis (last axis)")
     _steps(e, "wrapped_mse")
     return np.mean(e * e, axis=-1)
+
+
+def motion_error_split(angle: ArrayLike, reference: ArrayLike, dt: float = DT,
+                       speed_threshold: float = 0.2) -> dict[str, float]:
+    """Where a session's squared tracking error comes from: the steps where ``reference`` moves or holds still.
+
+    ``reference`` is the angle tracked (rad; the operator's true angle or the goal), ``angle`` the block's; a step
+    is *moving* when the reference's speed (central differences of the unwrapped reference) exceeds
+    ``speed_threshold`` rad/s. Returns ``moving_fraction`` (share of the steps), ``mse`` (rad^2, as
+    :func:`wrapped_mse`), ``mse_moving`` and ``mse_holding`` (each step class's contribution to ``mse``, so the two
+    add up to it) and ``moving_share`` (``mse_moving / mse``; nan when the error is 0).
+    """
+    a, r = _f64(angle, "angle"), _f64(reference, "reference")
+    if a.ndim != 1 or a.shape != r.shape:
+        raise ValueError(f"angle and reference must be 1-D of one length, got {a.shape} and {r.shape}")
+    n = _steps(r, "motion_error_split", minimum=2)
+    if not (math.isfinite(dt) and dt > 0 and math.isfinite(speed_threshold) and speed_threshold >= 0):
+        raise ValueError(f"dt must be > 0 and speed_threshold >= 0, got {dt!r}, {speed_threshold!r}")
+    e2 = wrapped_error(a, r) ** 2
+    moving = np.abs(np.gradient(np.unwrap(r))) / dt > speed_threshold
+    total = float(e2.sum())
+    mse = total / n
+    return {"moving_fraction": float(moving.mean()), "mse": mse, "mse_moving": float(e2[moving].sum()) / n,
+            "mse_holding": float(e2[~moving].sum()) / n,
+            "moving_share": float(e2[moving].sum()) / total if total > 0 else math.nan}
 
 
 # --------------------------------------------------------------------------- latency

@@ -203,3 +203,23 @@ def test_tracking_metrics_dict() -> None:
     assert m["energy_per_100_steps"] == pytest.approx(500.0)
     assert m["saturation_pct"] == 0.0
     assert m["mse"] == pytest.approx(M.wrapped_mse(angle, goal))
+
+
+def test_motion_error_split_charges_a_lag_to_the_moving_steps() -> None:
+    # the reference holds at 0, ramps to 1 rad at 1 rad/s, holds; the block follows 3 steps late
+    ref = np.concatenate([np.zeros(50), np.arange(1, 26) * 0.04, np.ones(50)])
+    block = np.concatenate([np.zeros(3), ref[:-3]])
+    s = M.motion_error_split(block, ref)
+    assert s["mse"] == pytest.approx(M.wrapped_mse(block, ref))
+    assert s["mse_moving"] + s["mse_holding"] == pytest.approx(s["mse"])
+    assert s["moving_fraction"] == pytest.approx(26 / 125)  # 25 ramp steps + the central difference at its end
+    # on the ramp the error is 0.12 rad; after it, two steps of the tail are held steps with error 0.08 and 0.04
+    assert s["mse_holding"] == pytest.approx((0.08**2 + 0.04**2) / 125)
+    assert s["moving_share"] == pytest.approx(1 - s["mse_holding"] / s["mse"])
+    assert math.isnan(M.motion_error_split(ref, ref)["moving_share"])
+    wrapped = M.motion_error_split(M.wrap_angle(block + 3.1), M.wrap_angle(ref + 3.1))  # crossing +-pi
+    assert wrapped["mse"] == pytest.approx(s["mse"]) and wrapped["moving_fraction"] == s["moving_fraction"]
+    with pytest.raises(ValueError):
+        M.motion_error_split(block, ref[:-1])
+    with pytest.raises(ValueError):
+        M.motion_error_split(block, ref, speed_threshold=-1.0)
