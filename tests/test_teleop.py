@@ -573,6 +573,26 @@ def test_cli_lead_runs_the_goal_ahead_of_a_replayed_ramp(tmp_path: Path, capsys)
     assert table_iv_path(0.16).name == "table4_telemanipulation_lead0.16.json"
 
 
+def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: Path):
+    from efold_lib.teleop.measure import table_iv, write_table_iv_markdown
+
+    paths = []
+    for lead in (0.0, 0.16):
+        out = tmp_path / f"t{lead}.json"
+        res = table_iv(tests=2, seconds=1.0, sensors=("imu",), policies=("zero", "no-such-policy"), out=out,
+                       lead_s=lead)
+        assert res["config"]["lead_s"] == lead and list(res["cells"]) == ["imu/zero"]
+        assert "no-such-policy" in res["missing_policies"]
+        assert [t["seed"] for t in res["cells"]["imu/zero"]["tests"]] == [0, 1]
+        paths.append(out)
+    md = write_table_iv_markdown(tmp_path / "t.md", paths).read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| imu | zero |")]
+    assert [r.split(" | ")[2] for r in rows] == ["0", "0.16"]
+    assert "--lead 0.16" in md and "0.03" in md
+    with pytest.raises(ValueError, match="lead"):
+        table_iv(tests=1, seconds=1.0, policies=("zero",), out=None, lead_s=-1.0)
+
+
 # ---------------------------------------------------------------------------- app
 def test_app_runs_as_an_asyncio_task_driven_by_the_stand_in():
     pytest.importorskip("ipywidgets")

@@ -65,6 +65,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out", type=Path, default=None,
                    help="JSON file (default data/results/table4_telemanipulation.json, "
                         "table4_telemanipulation_lead<S>.json with --lead)")
+    q.add_argument("--markdown-only", action="store_true",
+                   help="run nothing: render data/results/table4_telemanipulation*.json into table4_telemanipulation.md")
     q.set_defaults(func=_cmd_table)
 
 
@@ -116,7 +118,14 @@ def _round(x: Any) -> Any:
 def _cmd_table(args: argparse.Namespace) -> int:
     from efold_lib.cli import CliError
     from efold_lib.policies import PolicyLoadError
-    from efold_lib.teleop.measure import table_iv, table_iv_path
+    from efold_lib.teleop.measure import TABLE_IV_DEFAULT, table_iv, table_iv_path, write_table_iv_markdown
+
+    if args.markdown_only:
+        try:
+            print(f"written: {write_table_iv_markdown()}")
+        except (OSError, ValueError, KeyError) as exc:
+            raise CliError(f"cannot render Table IV: {str(exc).splitlines()[0]}") from None
+        return 0
 
     try:
         res = table_iv(tests=args.tests, seconds=args.seconds, sensors=args.sensors, policies=args.policies,
@@ -132,4 +141,6 @@ def _cmd_table(args: argparse.Namespace) -> int:
     for name, why in res["missing_policies"].items():
         print(f"skipped policy {name}: {why}", file=sys.stderr)
     print(f"written: {res['path']}")
+    if args.out is None or Path(args.out).resolve().parent == TABLE_IV_DEFAULT.parent.resolve():
+        print(f"written: {write_table_iv_markdown()}")
     return 0
