@@ -69,7 +69,10 @@ next_obs["achieved_goal"], obs["desired_goal"], info)`` for every transition.
 unwrapped across steps), ``goal_angle`` (rad, as set, the goal active for the
 next step), ``step_goal_angle`` (the goal the reward used), ``rotation_error``
 (``d``, rad), ``z_error`` (wrapped block z angle minus goal, rad, in
-(-pi, pi]), ``dropped``, ``diverged``, ``step``.
+(-pi, pi]), ``tilt`` (rad, in [0, pi]: the angle between the block's own z axis
+and the world's; about 0 while it lies on its bottom face, near pi/2 once it has
+turned over onto a side, where its z angle no longer means what it did),
+``dropped``, ``diverged``, ``step``.
 """
 
 from __future__ import annotations
@@ -155,6 +158,15 @@ def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
     nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
     dot = abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
     return 2.0 * float(np.arccos(min(dot, 1.0)))  # NumPy's arccos, as the batch path (math.acos can differ by an ulp)
+
+
+def _tilt_scalar(q: np.ndarray) -> float:
+    """Angle (rad, [0, pi]) between the body z axis of unit-ish quaternion ``q`` (w, x, y, z) and the world z axis."""
+    n2 = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not (n2 > 0.0 and math.isfinite(n2)):
+        return 0.0
+    c = 1.0 - 2.0 * float(q[1] * q[1] + q[2] * q[2]) / n2
+    return math.acos(min(1.0, max(-1.0, c)))
 
 
 def _yaw_scalar(q: np.ndarray) -> float:
@@ -492,6 +504,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             "step_goal_angle": goal_angle,
             "rotation_error": d,
             "z_error": _wrap_scalar(self._yaw - goal_angle),
+            "tilt": _tilt_scalar(achieved[3:]),
             "dropped": bool(dropped),
             "diverged": bool(diverged),
             "step": self._t,

@@ -33,9 +33,10 @@ from efold_lib.teleop import (
 class FakeEnv:
     """A first-order 'block' that follows the goal: enough to test the loop without MuJoCo."""
 
-    def __init__(self, gain: float = 0.5, drop_at: int | None = None) -> None:
+    def __init__(self, gain: float = 0.5, drop_at: int | None = None, tilts: dict[int, float] | None = None) -> None:
         self.gain = gain
         self.drop_at = drop_at
+        self.tilts = tilts or {}  # step -> tilt (rad) reported at that step
         self.steps = 0
         self.goals: list[float] = []
 
@@ -60,7 +61,8 @@ class FakeEnv:
         self.steps += 1
         self.angle += self.gain * (self.goal - self.angle)
         dropped = self.drop_at is not None and self.steps >= self.drop_at
-        return self._obs(), 0.0, dropped, False, {"angle": self.angle, "dropped": dropped, "diverged": False}
+        return self._obs(), 0.0, dropped, False, {"angle": self.angle, "dropped": dropped, "diverged": False,
+                                                  "tilt": self.tilts.get(self.steps, 0.05)}
 
     def close(self):
         pass
@@ -366,6 +368,35 @@ def test_drop_stops_the_loop_and_reports():
     assert loop.running and loop.stopped_reason is None
 
 
+def test_a_block_turned_over_on_the_palm_stops_the_loop_a_brief_tilt_does_not():
+    act = SimpleNamespace(act=lambda obs: np.zeros(20))
+    brief = {k: 1.2 for k in range(3, 7)}  # 4 steps above 60 degrees: a wobble
+    over = {k: 1.5 for k in range(10, 40)}  # turned over from step 10
+    m = TeleopLoop(act, SliderSource(SimpleNamespace(value=0.1)), env=FakeEnv(tilts={**brief, **over})).run(2.0)
+    assert m["tipped"] and not m["dropped"] and m["steps"] == 14  # the 5th step above the threshold ends it
+    assert "tipped" in m["stopped_reason"] and "Reset" in m["stopped_reason"]
+    m = TeleopLoop(act, SliderSource(SimpleNamespace(value=0.1)), env=FakeEnv(tilts=brief)).run(2.0)
+    assert not m["tipped"] and m["steps"] == 50
+    loose = TeleopLoop(act, SliderSource(SimpleNamespace(value=0.1)), env=FakeEnv(tilts=over), tip_tilt=1.55)
+    assert not loose.run(2.0)["tipped"]  # 1.5 rad is under a 1.55 rad threshold
+    for bad in (dict(tip_tilt=0.0), dict(tip_tilt=4.0), dict(tip_tilt=True), dict(tip_steps=0), dict(tip_steps=2.5)):
+        with pytest.raises(ValueError, match="tip_"):
+            TeleopLoop(act, SliderSource(SimpleNamespace(value=0.1)), env=FakeEnv(), **bad)
+
+
+def test_the_env_reports_the_blocks_tilt(env):
+    from efold_lib.env import _tilt_scalar, z_quat
+
+    assert _tilt_scalar(z_quat(1.3)) == pytest.approx(0.0, abs=1e-7)  # a pure z rotation does not tilt
+    on_side = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])  # 90 deg about x
+    assert _tilt_scalar(on_side) == pytest.approx(math.pi / 2)
+    assert _tilt_scalar(np.array([0.0, 1.0, 0.0, 0.0])) == pytest.approx(math.pi)  # upside down
+    assert _tilt_scalar(np.zeros(4)) == 0.0
+    env.reset(seed=0, options={"initial_angle": 0.0, "goal_angle": 0.0})
+    *_, info = env.step(np.zeros(20))
+    assert 0.0 <= info["tilt"] < 0.35  # lying on its face in the palm
+
+
 # ---------------------------------------------------------------------------- stand-in operator
 def test_stand_in_operator_is_seeded_smooth_and_human_like():
     a = StandInOperator(seed=5).values(1500)
@@ -588,7 +619,7 @@ def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: P
     md = write_table_iv_markdown(tmp_path / "t.md", paths).read_text()
     rows = [line for line in md.splitlines() if line.startswith("| imu | zero |")]
     assert [r.split(" | ")[2] for r in rows] == ["0", "0.16"]
-    assert "--lead 0.16" in md and "0.03" in md
+    assert "--lead 0.16" in md and "0.03" in md and "| tipped |" in md
     with pytest.raises(ValueError, match="lead"):
         table_iv(tests=1, seconds=1.0, policies=("zero",), out=None, lead_s=-1.0)
 

@@ -280,7 +280,7 @@ class PongGame:
             self.events.append(GameEvent("game_over", self.t))
 
     def drop(self) -> None:
-        """The robot dropped the block: one failure, and the game ends."""
+        """The robot lost the block (dropped it, or it turned over on the palm): one failure, and the game ends."""
         if self.over:
             return
         self.failures += 1

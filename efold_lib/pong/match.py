@@ -8,8 +8,8 @@ control mode              what moves the paddle
                           the sensor has none): the baseline, no robot in the loop
 ``telemanipulated``       the operator's angle through the same sensor is the end-effect goal of the
                           teleoperation loop (safety layer -> policy -> MuJoCo); the z angle of the
-                          block *in the robot's hand* moves the paddle. A dropped block (or a MuJoCo
-                          divergence) ends the game as a failure
+                          block *in the robot's hand* moves the paddle. A dropped block (or one turned
+                          over on the palm, or a MuJoCo divergence) ends the game as a failure
 ========================  ===========================================================================
 
 Game ``i`` of a series started with ``seed`` uses seed ``seed + i`` for the game (serves and
@@ -148,7 +148,7 @@ def play_game(
             rec = None
             if loop is not None:
                 rec = loop.step()
-                if rec.dropped or rec.diverged:
+                if rec.dropped or rec.diverged or rec.tipped:
                     game.drop()
                     if on_step is not None:
                         on_step(game, rec)

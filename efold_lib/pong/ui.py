@@ -130,7 +130,7 @@ class PongApp:
             self._teleop_view(rec, loop)
         if self.game.over or rec.estop:
             return
-        if rec.dropped or rec.diverged:
+        if rec.dropped or rec.diverged or rec.tipped:
             self.game.drop()
         else:
             if self.player is not None:

@@ -100,10 +100,12 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json(args.json, m)
     keys = ("source", "policy", "steps", "loop_ms_p50", "loop_ms_p99", "overruns", "mse", "saturation_pct",
-            "latency_steps", "latency_s", "dropped", "hold_events")
+            "latency_steps", "latency_s", "dropped", "tipped", "hold_events")
     print(json.dumps({k: _round(m.get(k)) for k in keys}))
     if m.get("dropped"):
         print("the block was dropped: the loop stopped", file=sys.stderr)
+    elif m.get("tipped"):
+        print("the block turned over on the palm: the loop stopped", file=sys.stderr)
     if m.get("fresh_pct") == 0.0:
         print(f"warning: the {args.source} source delivered no data; the hand held still", file=sys.stderr)
     return 0
@@ -137,6 +139,7 @@ def _cmd_table(args: argparse.Namespace) -> int:
         print(f"{key:24s} mse {cell['mse']['mean']:.4f} +- {cell['mse']['std']:.4f} rad^2  "
               f"vs operator {cell['mse_operator']['mean']:.4f}  "
               f"sat {cell['saturation_pct']['mean']:.2f} %  drops {cell['drops']}/{args.tests}  "
+              f"tipped {cell['tips']}/{args.tests}  "
               f"lag {cell['latency_s']['mean']:.3f} s  p99 {cell['loop_ms_p99']['mean']:.2f} ms")
     for name, why in res["missing_policies"].items():
         print(f"skipped policy {name}: {why}", file=sys.stderr)

@@ -24,7 +24,9 @@ generation the collector no longer walks; a full collection then walks only what
 (its records). Objects are still freed by reference counting as usual; only reference cycles among the
 frozen objects would wait for :func:`gc.unfreeze`.
 
-A dropped block (or a MuJoCo divergence) stops the loop: ``loop.stopped_reason`` says so and
+A dropped block, a block that has turned over on the palm (tilted more than ``tip_tilt`` for ``tip_steps`` steps:
+its z angle, the end effect, no longer means anything) or a MuJoCo divergence stops the loop:
+``loop.stopped_reason`` says so and
 :meth:`TeleopLoop.reset` starts over. :meth:`TeleopLoop.estop` latches the safety layer's
 emergency stop: the simulation is frozen (no policy, no physics) until :meth:`TeleopLoop.reset`.
 """
@@ -118,6 +120,8 @@ class StepRecord:
     action: np.ndarray | None = None
     sensor_ms: float = math.nan
     """The part of ``compute_ms`` spent reading the source (a simulated camera: frame synthesis + ArUco detection)."""
+    tipped: bool = False
+    """The block has turned over on the palm (this step ended the session)."""
 
 
 def _percentile(x: np.ndarray, q: float) -> float:
@@ -179,6 +183,9 @@ class TeleopLoop:
             kept window, while step counts, overruns and safety counters cover the whole session.
         freeze_gc: call :func:`gc.freeze` when a run starts (see the module docstring: it keeps full garbage
             collections, which otherwise cost more than a 40 ms step here, out of the loop).
+        tip_tilt: tilt (rad, the env's ``info["tilt"]``) above which the block counts as turning over; default 60
+            degrees (in normal teleoperation the block tilts up to about 35 degrees).
+        tip_steps: consecutive steps above ``tip_tilt`` that stop the session as *tipped* (default 5, 0.2 s).
     """
 
     def __init__(
@@ -196,7 +203,15 @@ class TeleopLoop:
         keep_actions: bool = True,
         max_records: int | None = None,
         freeze_gc: bool = True,
+        tip_tilt: float = math.radians(60.0),
+        tip_steps: int = 5,
     ) -> None:
+        if not (isinstance(tip_tilt, (int, float)) and not isinstance(tip_tilt, bool) and 0.0 < tip_tilt <= math.pi):
+            raise ValueError(f"tip_tilt must be an angle in (0, pi] rad, got {tip_tilt!r}")
+        if isinstance(tip_steps, bool) or not isinstance(tip_steps, int) or tip_steps < 1:
+            raise ValueError(f"tip_steps must be an integer >= 1, got {tip_steps!r}")
+        self.tip_tilt = float(tip_tilt)
+        self.tip_steps = int(tip_steps)
         if env is None:
             from efold_lib.env import make_env
 
@@ -250,6 +265,8 @@ class TeleopLoop:
         self.overrun_total = 0
         self.dropped_any = False
         self.diverged_any = False
+        self.tipped_any = False
+        self._tilted_steps = 0
         self.late_steps = 0
         self.next_deadline: float | None = None
         """Clock time by which the current step should end (real-time runs; ``None`` otherwise): a view may skip
@@ -302,7 +319,7 @@ class TeleopLoop:
         out = self.safety.update(cmd.value, t, self.block_angle, fresh=cmd.fresh, stale=cmd.stale,
                                  source=cmd.source if cmd.source else None)
         events += out.events
-        dropped = diverged = False
+        dropped = diverged = tipped = False
         action = None
         if out.estop:
             saturation = math.nan
@@ -313,16 +330,25 @@ class TeleopLoop:
             self.obs = obs
             self.block_angle = float(info["angle"])
             dropped, diverged = bool(info["dropped"]), bool(info["diverged"])
+            tilt = float(info.get("tilt", 0.0))
+            self._tilted_steps = self._tilted_steps + 1 if tilt > self.tip_tilt else 0
+            tipped = not (dropped or diverged) and self._tilted_steps >= self.tip_steps
             saturation = float(np.mean(np.abs(np.clip(action, -1, 1)) >= SATURATION_LEVEL))
         compute_ms = 1000.0 * (clock.now() - t0)
-        if dropped or diverged:
-            why = "drop: the block left the palm" if dropped else "diverged: MuJoCo state reset"
+        if dropped or diverged or tipped:
+            if dropped:
+                why = "drop: the block left the palm"
+            elif diverged:
+                why = "diverged: MuJoCo state reset"
+            else:
+                why = (f"tipped: the block turned over on the palm (tilted more than {math.degrees(self.tip_tilt):.0f}"
+                       f" deg for {self.tip_steps} steps)")
             events.append(why)
             self.safety.events.append((t, why))
             self.stop(why + "; press Reset")
         rec = StepRecord(self.k, t, cmd.source, cmd.value, out.goal, self.block_angle, cmd.true_angle, cmd.fresh,
                          cmd.stale, out.hold, out.estop, out.rejected, saturation, compute_ms, dropped, diverged,
-                         events, action, sensor_ms)
+                         events, action, sensor_ms, tipped)
         if not out.estop:
             self.records.append(rec)
             if self.keep_actions and action is not None:
@@ -331,6 +357,7 @@ class TeleopLoop:
             self.overrun_total += compute_ms > 1000.0 * self.budget_s
             self.dropped_any |= dropped
             self.diverged_any |= diverged
+            self.tipped_any |= tipped
             if self.max_records is not None and len(self.records) > self.max_records + 500:
                 cut = len(self.records) - self.max_records  # trim in chunks: amortised O(1) per step
                 del self.records[:cut]
@@ -462,6 +489,7 @@ class TeleopLoop:
         out.update({
             "dropped": bool(self.dropped_any),
             "diverged": bool(self.diverged_any),
+            "tipped": bool(self.tipped_any),
             "hold_events": int(s.hold_events),
             "hold_steps": int(np.count_nonzero(a["hold"])),
             "fresh_pct": float(100.0 * np.mean(a["fresh"])) if a["fresh"].size else math.nan,

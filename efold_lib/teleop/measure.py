@@ -178,10 +178,13 @@ def table_iv(
                         a = loop.arrays()
                         traces.setdefault(key, []).append({k: a[k] for k in ("t", "goal", "angle", "true_angle")})
                     if progress is not None:
-                        progress(f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}")
+                        progress(f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}, "
+                                 f"tipped {m.get('tipped', False)}")
                 cell = {name: _mean_std([r.get(name) for r in runs]) for name in TABLE_METRICS}
                 drops = sum(bool(r["dropped"]) for r in runs)
-                cell.update({"drops": drops, "drop_rate": drops / max(1, len(runs)), "tests": runs})
+                tips = sum(bool(r.get("tipped")) for r in runs)
+                cell.update({"drops": drops, "drop_rate": drops / max(1, len(runs)), "tips": tips,
+                             "failures": drops + tips, "tests": runs})
                 cells[key] = cell
     finally:
         env.close()
@@ -232,11 +235,12 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
               "operator* compares the robot's block with the operator's true angle (what a lead must be judged by), "
               "*vs goal* with the goal the loop sent. Lag: behind the operator, from the phase at the dominant "
               "frequency. Loop: compute per 40 ms step (sensor + safety + policy + 20 physics substeps), mean over "
-              "the tests of each test's p50 and p99, fast mode.",
+              "the tests of each test's p50 and p99, fast mode. A test ends early when the block drops or turns over on "
+              "the palm (*tipped*: tilted over 60 degrees for 0.2 s); its MSE covers the steps before.",
               "",
               "| sensor | policy | lead (s) | tests | MSE vs operator mean / median / worst | MSE vs goal (mean) | "
-              "saturation % | drops | lag (s) | loop p50 / p99 (ms) |",
-              "|---|---|---:|---:|---|---:|---:|---:|---:|---|"]
+              "saturation % | drops | tipped | lag (s) | loop p50 / p99 (ms) |",
+              "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---|"]
     for res in results:
         lead = float(res["config"].get("lead_s", 0.0))
         for key, cell in res["cells"].items():
@@ -248,8 +252,9 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             lag = _stats([t.get("latency_operator_s") for t in tests])[0]
             p50 = _stats([t.get("loop_ms_p50") for t in tests])[0]
             p99 = _stats([t.get("loop_ms_p99") for t in tests])[0]
+            tips = cell.get("tips", "n/a")  # tables from before the loop stopped on a turned-over block: not counted
             lines.append(f"| {sensor} | {policy} | {lead:g} | {len(tests)} | {op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | "
-                         f"{goal_mean:.4f} | {sat:.2f} | {cell['drops']} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
+                         f"{goal_mean:.4f} | {sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
     lines += ["", f"The paper's best human-online MSE (dense policy + camera, a person operating): "
                   f"{PAPER_BEST_HUMAN_ONLINE_MSE} (transcribed from the paper)."]
     return "\n".join(lines) + "\n"
