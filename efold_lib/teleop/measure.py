@@ -26,7 +26,7 @@ from efold_lib.paths import RESULTS_DIR
 from efold_lib.teleop.loop import MonotonicClock, TeleopLoop
 from efold_lib.teleop.operator import StandInOperator
 from efold_lib.teleop.runlog import RunLog
-from efold_lib.teleop.safety import SafetyLayer
+from efold_lib.teleop.safety import SafetyConfig, SafetyLayer
 from efold_lib.teleop.sources import make_source
 
 __all__ = ["TABLE_IV_DEFAULT", "TABLE_IV_MD", "run_session", "table_iv", "table_iv_markdown", "table_iv_path",
@@ -144,7 +144,7 @@ def table_iv(
     prediction (:attr:`SafetyConfig.lead_s`; 0, the default, is off); with a lead the goal sent runs ahead of the
     operator, so ``mse_operator`` (block vs the operator's true angle) is the number to compare.
     """
-    SafetyLayer(lead_s=lead_s)  # a bad lead fails here, before any policy loads
+    SafetyConfig(lead_s=lead_s)  # a bad lead fails here, before any policy loads
     from efold_lib.env import make_env
     from efold_lib.policies import PolicyLoadError
 
