@@ -19,13 +19,9 @@ def _positive_float(text: str) -> float:
 
 
 def _nonneg_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(x) and x >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return x
+    from efold_lib.cli import nonneg_float
+
+    return nonneg_float(text)
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:

@@ -113,10 +113,14 @@ def _mean_std(values: Sequence[float]) -> dict[str, float]:
 
 def write_json(path: str | os.PathLike[str], data: Any) -> Path:
     """Write ``data`` as strict JSON (NaN -> null), atomically; returns the path."""
+    return _write_text_atomic(path, json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
+
+
+def _write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.tmp")
-    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, p)
     return p
 
@@ -269,9 +273,4 @@ def write_table_iv_markdown(out: str | os.PathLike[str] = TABLE_IV_MD,
     results = [json.loads(Path(p).read_text(encoding="utf-8")) for p in paths]
     if not results:
         raise FileNotFoundError(f"no Table IV JSON to render (looked in {RESULTS_DIR})")
-    dest = Path(out)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    tmp.write_text(table_iv_markdown(results), encoding="utf-8")
-    os.replace(tmp, dest)
-    return dest
+    return _write_text_atomic(out, table_iv_markdown(results))
