@@ -56,6 +56,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "DT",
+    "bootstrap_mean_ci",
     "SATURATION_LEVEL",
     "SETTLING_BAND",
     "STEADY_STATE_WINDOW",
@@ -385,3 +386,29 @@ def drop_rate(dropped: ArrayLike) -> float:
     """Fraction of trials dropped (``nan`` for no trials)."""
     d = np.asarray(dropped, dtype=bool)
     return float(np.mean(d)) if d.size else math.nan
+
+
+# --------------------------------------------------------------------------- uncertainty of a mean over tests
+def bootstrap_mean_ci(values: ArrayLike, level: float = 0.95, resamples: int = 10_000,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap confidence interval ``(low, high)`` of the mean of ``values`` (any unit).
+
+    Per-test tracking errors are skewed (a few bad sessions dominate the mean), so the interval is resampled
+    rather than taken from a normal approximation. Paired differences (the same seeds with two settings) give
+    the interval of the change. ``resamples`` resamples with a fixed ``seed``, so a table renders the same
+    numbers every time. Non-finite values are an error; fewer than 2 values give ``(nan, nan)``.
+    """
+    a = _f64(values, "values").ravel()
+    if not np.all(np.isfinite(a)):
+        raise ValueError("values must be finite")
+    if not 0.0 < float(level) < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if int(resamples) < 100:
+        raise ValueError(f"resamples must be >= 100, got {resamples!r}")
+    if a.size < 2:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = a[rng.integers(0, a.size, size=(int(resamples), a.size))].mean(axis=1)
+    tail = (1.0 - float(level)) / 2.0
+    low, high = np.quantile(means, [tail, 1.0 - tail])
+    return float(low), float(high)

@@ -223,3 +223,20 @@ def test_motion_error_split_charges_a_lag_to_the_moving_steps() -> None:
         M.motion_error_split(block, ref[:-1])
     with pytest.raises(ValueError):
         M.motion_error_split(block, ref, speed_threshold=-1.0)
+
+
+def test_bootstrap_mean_ci_covers_the_mean_and_narrows_with_more_tests():
+    rng = np.random.default_rng(3)
+    few, many = rng.exponential(0.05, 10), rng.exponential(0.05, 1000)
+    lo, hi = M.bootstrap_mean_ci(few)
+    assert lo < few.mean() < hi
+    lo2, hi2 = M.bootstrap_mean_ci(many)
+    assert lo2 < 0.05 < hi2  # the true mean of the exponential
+    assert hi2 - lo2 < (hi - lo) / 3  # ~ 1/sqrt(n): 10x the tests, ~3x narrower
+    assert M.bootstrap_mean_ci(few) == (lo, hi)  # seeded: a table renders the same numbers
+    assert M.bootstrap_mean_ci([0.2, 0.2, 0.2]) == pytest.approx((0.2, 0.2))
+    assert all(math.isnan(x) for x in M.bootstrap_mean_ci([0.1]))
+    with pytest.raises(ValueError, match="finite"):
+        M.bootstrap_mean_ci([0.1, math.nan])
+    with pytest.raises(ValueError, match="level"):
+        M.bootstrap_mean_ci([0.1, 0.2], level=1.0)

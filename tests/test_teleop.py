@@ -617,11 +617,35 @@ def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: P
         assert [t["seed"] for t in res["cells"]["imu/zero"]["tests"]] == [0, 1]
         paths.append(out)
     md = write_table_iv_markdown(tmp_path / "t.md", paths).read_text()
-    rows = [line for line in md.splitlines() if line.startswith("| imu | zero |")]
+    table, effect = md.split("Effect of the lead")
+    rows = [line for line in table.splitlines() if line.startswith("| imu | zero |")]
     assert [r.split(" | ")[2] for r in rows] == ["0", "0.16"]
     assert "--lead 0.16" in md and "0.03" in md and "| tipped |" in md
+    assert "95 % CI of the mean" in table and "paired by operator seed" in effect
+    assert [line.split(" | ")[3] for line in effect.splitlines() if line.startswith("| imu | zero |")] == ["2"]
     with pytest.raises(ValueError, match="lead"):
         table_iv(tests=1, seconds=1.0, policies=("zero",), out=None, lead_s=-1.0)
+
+
+def test_lead_effect_pairs_tests_by_seed_and_skips_unmatched_cells():
+    from efold_lib.teleop.measure import lead_effect
+
+    def res(lead, cells):
+        return {"config": {"lead_s": lead}, "cells": {k: {"tests": [{"seed": s, "mse_operator": m} for s, m in v]}
+                                                      for k, v in cells.items()}}
+
+    base = res(0.0, {"imu/a": [(0, 0.10), (1, 0.20), (2, 0.30), (3, 0.40)], "camera/a": [(0, 0.1)]})
+    led = res(0.16, {"imu/a": [(3, 0.30), (1, 0.15), (2, 0.35), (0, 0.05), (9, 5.0)],  # seed 9: no partner
+                     "imu/b": [(0, 0.1), (1, 0.2)]})  # no lead-0 cell: skipped
+    rows = lead_effect([base, led])
+    assert len(rows) == 1
+    r = rows[0]
+    assert (r["sensor"], r["policy"], r["lead_s"], r["tests"]) == ("imu", "a", 0.16, 4)
+    assert r["mean_change"] == pytest.approx((-0.05 - 0.05 + 0.05 - 0.10) / 4)
+    assert (r["better"], r["worse"]) == (3, 1)
+    lo, hi = r["ci"]
+    assert -0.10 <= lo <= r["mean_change"] <= hi <= 0.05
+    assert lead_effect([base]) == []
 
 
 # ---------------------------------------------------------------------------- app

@@ -242,9 +242,11 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
               "the tests of each test's p50 and p99, fast mode. A test ends early when the block drops or turns over on "
               "the palm (*tipped*: tilted over 60 degrees for 0.2 s); its MSE covers the steps before.",
               "",
-              "| sensor | policy | lead (s) | tests | MSE vs operator mean / median / worst | MSE vs goal (mean) | "
-              "saturation % | drops | tipped | lag (s) | loop p50 / p99 (ms) |",
-              "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---|"]
+              "*95 % CI*: percentile bootstrap of the mean over the tests (metrics.bootstrap_mean_ci).",
+              "",
+              "| sensor | policy | lead (s) | tests | MSE vs operator mean / median / worst | 95 % CI of the mean | "
+              "MSE vs goal (mean) | saturation % | drops | tipped | lag (s) | loop p50 / p99 (ms) |",
+              "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---|"]
     for res in results:
         lead = float(res["config"].get("lead_s", 0.0))
         for key, cell in res["cells"].items():
@@ -257,11 +259,66 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             p50 = _stats([t.get("loop_ms_p50") for t in tests])[0]
             p99 = _stats([t.get("loop_ms_p99") for t in tests])[0]
             tips = cell.get("tips", "n/a")  # tables from before the loop stopped on a turned-over block: not counted
+            lo, hi = _ci([t.get("mse_operator") for t in tests])
             lines.append(f"| {sensor} | {policy} | {lead:g} | {len(tests)} | {op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | "
-                         f"{goal_mean:.4f} | {sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
+                         f"{lo:.4f} - {hi:.4f} | {goal_mean:.4f} | {sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | "
+                         f"{p50:.2f} / {p99:.2f} |")
+    lines += _lead_effect_lines(results)
     lines += ["", f"The paper's best human-online MSE (dense policy + camera, a person operating): "
                   f"{PAPER_BEST_HUMAN_ONLINE_MSE} (transcribed from the paper)."]
     return "\n".join(lines) + "\n"
+
+
+def _ci(values: Sequence[Any]) -> tuple[float, float]:
+    from efold_lib.metrics import bootstrap_mean_ci
+
+    a = np.asarray([v for v in values if v is not None], dtype=np.float64)
+    return bootstrap_mean_ci(a[np.isfinite(a)])
+
+
+def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Paired effect of the command prediction: for every cell of a result with a lead that also appears in a
+    result without one, with the same operator seeds, the per-seed change of the MSE against the operator
+    (lead minus no lead, rad^2): ``{sensor, policy, lead_s, tests, mean_change, ci, better, worse}``.
+    ``better``/``worse`` count the seeds whose MSE fell/rose."""
+    base = [r for r in results if not float(r["config"].get("lead_s", 0.0))]
+    rows: list[dict[str, Any]] = []
+    for res in results:
+        lead = float(res["config"].get("lead_s", 0.0))
+        if not lead:
+            continue
+        for key, cell in res["cells"].items():
+            ref = next((b["cells"][key] for b in base if key in b["cells"]), None)
+            if ref is None:
+                continue
+            before = {t["seed"]: t.get("mse_operator") for t in ref["tests"] if "seed" in t}
+            pairs = [(before[t["seed"]], t.get("mse_operator")) for t in cell["tests"]
+                     if t.get("seed") in before and before[t["seed"]] is not None and t.get("mse_operator") is not None]
+            pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
+            if len(pairs) < 2:
+                continue
+            d = np.array([b - a for a, b in pairs])
+            sensor, policy = key.split("/", 1)
+            from efold_lib.metrics import bootstrap_mean_ci
+
+            rows.append({"sensor": sensor, "policy": policy, "lead_s": lead, "tests": len(pairs),
+                         "mean_change": float(d.mean()), "ci": bootstrap_mean_ci(d),
+                         "better": int((d < 0).sum()), "worse": int((d > 0).sum())})
+    return rows
+
+
+def _lead_effect_lines(results: Sequence[dict[str, Any]]) -> list[str]:
+    rows = lead_effect(results)
+    if not rows:
+        return []
+    lines = ["", "Effect of the lead, paired by operator seed (MSE vs operator with the lead minus without, rad^2; "
+                 "95 % CI by bootstrap; an interval that excludes 0 is a change the tests resolve):", "",
+             "| sensor | policy | lead (s) | tests | mean change | 95 % CI | seeds better / worse |",
+             "|---|---|---:|---:|---:|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['sensor']} | {r['policy']} | {r['lead_s']:g} | {r['tests']} | {r['mean_change']:+.4f} | "
+                     f"{r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | {r['better']} / {r['worse']} |")
+    return lines
 
 
 def write_table_iv_markdown(out: str | os.PathLike[str] = TABLE_IV_MD,
