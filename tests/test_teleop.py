@@ -312,6 +312,38 @@ def test_command_prediction_settings_are_checked(bad):
         SafetyLayer(**bad)
 
 
+def test_goal_leash_keeps_the_goal_near_the_block_on_the_operator_side():
+    s = SafetyLayer(max_rate=None, blend_s=0.0, leash=1.0)
+    assert s.update(0.0, 0.0, 0.0).goal == 0.0
+    far = s.update(3.0, DT, 0.2)  # the operator ran 3 rad ahead of a block at 0.2
+    assert far.leashed and far.goal == pytest.approx(1.2)
+    near = s.update(0.5, 2 * DT, 0.2)
+    assert not near.leashed and near.goal == pytest.approx(0.5)
+    behind = s.update(-2.0, 3 * DT, 0.2)  # and now far the other way
+    assert behind.leashed and behind.goal == pytest.approx(-0.8)
+    assert s.leashed_steps == 2 and s.summary()["leashed_steps"] == 2
+    # unwrapped: the operator turns a full turn while the block stays at 2 pi + 0.1; wrapped they agree again at
+    # the end, but the leash keeps pulling the block forward, the way the operator went, not back
+    w = SafetyLayer(max_rate=None, blend_s=0.0, leash=0.5)
+    w.reset(2 * math.pi)
+    ramp = [w.update(2 * math.pi * k / 40, (k + 1) * DT, 2 * math.pi + 0.1) for k in range(1, 41)]
+    assert ramp[-1].leashed and ramp[-1].goal == pytest.approx(2 * math.pi + 0.6)
+    # the rate limit bounds the leashed goal too, and HOLD sits on the block whatever the leash
+    r = SafetyLayer(max_rate=2.0, blend_s=0.0, leash=0.3)
+    goals = [r.update(2.5, k * DT, 1.0 * k * DT).goal for k in range(40)]
+    assert np.abs(np.diff(goals)).max() <= 2.0 * DT + 1e-12
+    assert goals[-1] == pytest.approx(39 * DT + 0.3)
+    held = [r.update(None, (40 + k) * DT, 3.0, fresh=False) for k in range(4)]
+    assert held[-1].hold and held[-1].goal == 3.0
+    assert SafetyLayer(blend_s=0.0).update(4.0, 0.0, 0.0).leashed is False  # off by default
+
+
+@pytest.mark.parametrize("bad", [-0.5, math.nan, math.inf, "1"])
+def test_goal_leash_setting_is_checked(bad):
+    with pytest.raises(ValueError, match="leash"):
+        SafetyLayer(leash=bad)
+
+
 def test_bumpless_source_switch():
     a, b = SimpleNamespace(value=1.0), SimpleNamespace(value=-0.5)
     fake = FakeEnv()
@@ -602,6 +634,26 @@ def test_cli_lead_runs_the_goal_ahead_of_a_replayed_ramp(tmp_path: Path, capsys)
     assert np.allclose(ahead[30:], 0.2, atol=1e-6)  # past the start blend: 0.2 s x 1 rad/s ahead
     assert table_iv_path(0.0).name == "table4_telemanipulation.json"
     assert table_iv_path(0.16).name == "table4_telemanipulation_lead0.16.json"
+    assert table_iv_path(0.16, 1.5).name == "table4_telemanipulation_lead0.16_leash1.5.json"
+    assert table_iv_path(0.0, 2.0).name == "table4_telemanipulation_leash2.json"
+
+
+def test_cli_leash_holds_a_replayed_jump_near_the_block(tmp_path: Path, capsys):
+    from efold_lib import goals
+    from efold_lib.cli import main
+
+    csv = tmp_path / "jump.csv"
+    goals.save_csv(csv, np.r_[np.zeros(30), np.full(50, 2.5)], n=80)
+    log = tmp_path / "j.jsonl"
+    out = tmp_path / "j.json"
+    assert main(["teleop", "--source", "csv", "--csv", str(csv), "--policy", "zero", "--fast", "--seconds", "3",
+                 "--leash", "0.4", "--max-rate", "100", "--log", str(log), "--json", str(out)]) == 0
+    capsys.readouterr()
+    run = load_run_log(log)
+    gap = np.abs(np.asarray(run["goal"]) - np.asarray(run["angle"]))
+    assert gap.max() <= 0.4 + 0.2  # the leash bounds the goal to 0.4 rad from the block of the step before
+    assert json.loads(out.read_text())["leashed_steps"] > 0
+    assert main(["teleop", "--source", "script", "--policy", "zero", "--leash", "-1"]) == 2
 
 
 def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: Path):
@@ -622,7 +674,7 @@ def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: P
     assert [r.split(" | ")[2] for r in rows] == ["0", "0.16"]
     assert "--lead 0.16" in md and "0.03" in md and "| tipped |" in md
     assert "95 % CI of the mean" in table and "paired by operator seed" in effect
-    assert [line.split(" | ")[3] for line in effect.splitlines() if line.startswith("| imu | zero |")] == ["2"]
+    assert [line.split(" | ")[4] for line in effect.splitlines() if line.startswith("| imu | zero |")] == ["2"]
     with pytest.raises(ValueError, match="lead"):
         table_iv(tests=1, seconds=1.0, policies=("zero",), out=None, lead_s=-1.0)
 
@@ -676,6 +728,9 @@ def test_app_runs_as_an_asyncio_task_driven_by_the_stand_in():
     assert app.loop.safety.config.lead_s == 0.0
     app.lead_slider.value = 0.2  # the command prediction from the widget
     assert app.loop.safety.config.lead_s == pytest.approx(0.2)
+    assert app.loop.safety.config.leash == 0.0
+    app.leash_slider.value = 1.5  # the goal leash from the widget
+    assert app.loop.safety.config.leash == pytest.approx(1.5)
     app.close()
     chart = StripChart(seconds=2.0, width=100, height=40)
     for k in range(80):

@@ -45,6 +45,9 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lead", type=_nonneg_float, default=0.0,
                    help="command prediction: the goal leads the operator's command by S seconds along its velocity "
                         "(default 0: off; see SafetyConfig.lead_s)")
+    p.add_argument("--leash", type=_nonneg_float, default=0.0,
+                   help="goal leash: the goal sent stays within R rad of the block's angle (default 0: off; see "
+                        "SafetyConfig.leash)")
     p.add_argument("--keep-seconds", type=_positive_float, default=600.0,
                    help="metrics cover the newest S seconds of records (memory stays bounded; default 600)")
     p.add_argument("--json", type=Path, default=None, help="write the measurements to this JSON file")
@@ -58,9 +61,11 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", type=int_at_least(0), default=0)
     q.add_argument("--lead", type=_nonneg_float, default=0.0,
                    help="command prediction lead (s) of the safety layer in every test (default 0: off)")
+    q.add_argument("--leash", type=_nonneg_float, default=0.0,
+                   help="goal leash (rad) of the safety layer in every test (default 0: off)")
     q.add_argument("--out", type=Path, default=None,
                    help="JSON file (default data/results/table4_telemanipulation.json, "
-                        "table4_telemanipulation_lead<S>.json with --lead)")
+                        "table4_telemanipulation_lead<S>[_leash<R>].json with --lead/--leash)")
     q.add_argument("--markdown-only", action="store_true",
                    help="run nothing: render data/results/table4_telemanipulation*.json into table4_telemanipulation.md")
     q.set_defaults(func=_cmd_table)
@@ -84,7 +89,7 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
     try:
         m = run_session(args.source, policy, seconds=args.seconds, seed=args.seed, realtime=args.realtime,
                         csv=args.csv, log=args.log, device=args.device,
-                        safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead),
+                        safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead, leash=args.leash),
                         max_records=max(1, int(round(args.keep_seconds / 0.04))))
     except SourceError as exc:
         raise CliError(str(exc)) from None
@@ -127,8 +132,8 @@ def _cmd_table(args: argparse.Namespace) -> int:
 
     try:
         res = table_iv(tests=args.tests, seconds=args.seconds, sensors=args.sensors, policies=args.policies,
-                       seed=args.seed, out=args.out or table_iv_path(args.lead), lead_s=args.lead,
-                       progress=lambda s: print(s, file=sys.stderr, flush=True))
+                       seed=args.seed, out=args.out or table_iv_path(args.lead, args.leash), lead_s=args.lead,
+                       leash=args.leash, progress=lambda s: print(s, file=sys.stderr, flush=True))
     except PolicyLoadError as exc:
         raise CliError(str(exc).splitlines()[0]) from None
     for key, cell in res["cells"].items():

@@ -496,6 +496,7 @@ class TeleopLoop:
             "rejected": int(s.rejected),
             "switches": int(s.switches),
             "rate_limited_steps": int(s.limited_steps),
+            "leashed_steps": int(s.leashed_steps),
             "estop": bool(s.estopped),
             "stopped_reason": self.stopped_reason,
         })

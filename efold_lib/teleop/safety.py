@@ -20,6 +20,10 @@ refuses discontinuous or non-finite ones), for one z angle:
   rad. It offsets the policy's own lag behind a moving goal (a lead compensator, as predictive displays and
   command predictors do for delayed teleoperation); it is off during HOLD, the bumpless blend and an e-stop, and
   the rate limit still bounds the goal sent;
+* **goal leash** (opt-in, ``leash > 0``): the goal sent stays within ``leash`` rad of the block's angle, on the
+  side the operator went (a reference governor: the policy chases a carrot that moves ahead of the block instead of
+  a goal far away). A goal nearly pi away is ambiguous to a policy that sees it as a quaternion: it may turn the
+  long way round or stall between the two ways. Applied before the rate limit, off in HOLD and after an e-stop;
 * **emergency stop**: :meth:`SafetyLayer.estop` freezes the goal at the block's angle and
   latches; every later :meth:`SafetyLayer.update` reports ``estop`` until :meth:`SafetyLayer.reset`.
 
@@ -90,12 +94,14 @@ class SafetyConfig:
     """Fresh commands in the least-squares line that estimates the command's velocity (>= 2)."""
     max_lead: float = 0.5
     """Cap of the prediction's offset from the command (rad)."""
+    leash: float = 0.0
+    """Goal leash: the goal sent is at most this far from the block's angle (rad; 0: off)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.lead_window, bool) or not isinstance(self.lead_window, numbers.Integral) \
                 or self.lead_window < 2:
             raise ValueError(f"SafetyConfig.lead_window must be an integer >= 2, got {self.lead_window!r}")
-        for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead"):
+        for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead", "leash"):
             v = getattr(self, name)
             if not isinstance(v, numbers.Real) or not math.isfinite(float(v)) or float(v) < 0:
                 raise ValueError(f"SafetyConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -135,6 +141,8 @@ class SafetyOutput:
     """Events of this update: ``reject: ...``, ``hold``, ``resume``, ``switch: a -> b``, ``estop``."""
     lead: float = 0.0
     """The command prediction's offset in this goal (rad; 0 when ``lead_s`` is 0 or the prediction is off)."""
+    leashed: bool = False
+    """The goal leash held this step's goal back toward the block."""
 
 
 class SafetyLayer:
@@ -179,6 +187,7 @@ class SafetyLayer:
         self.hold_events = 0
         self.switches = 0
         self.limited_steps = 0
+        self.leashed_steps = 0
         self.estops = 0
         self.events: list[tuple[float | None, str]] = []
         """All events so far as ``(t, text)``."""
@@ -301,6 +310,13 @@ class SafetyLayer:
             elif len(self._recent) >= 2:
                 lead = max(-cfg.max_lead, min(cfg.max_lead, self._velocity() * cfg.lead_s))
         target = cmd + self._offset + lead
+        leashed = False
+        if cfg.leash > 0:
+            here, _ = validate_command(block_angle, math.inf)
+            if here is not None and abs(target - here) > cfg.leash:
+                target = here + math.copysign(cfg.leash, target - here)
+                leashed = True
+                self.leashed_steps += 1
         delta = target - self.goal
         limited = abs(delta) > cfg.max_step
         if limited:
@@ -308,7 +324,7 @@ class SafetyLayer:
             self.limited_steps += 1
         self.goal += delta
         return SafetyOutput(self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev,
-                            lead)
+                            lead, leashed)
 
     def _velocity(self) -> float:
         """Least-squares slope (rad/s) of the recent fresh commands (at least two)."""
@@ -319,11 +335,11 @@ class SafetyLayer:
         return float(t @ (x - x.mean()) / den) if den > 0 else 0.0
 
     def summary(self) -> dict[str, Any]:
-        """Counters as a dict: ``rejected``, ``hold_events``, ``switches``, ``limited_steps``, ``estops``, ``hold``,
-        ``estopped``."""
+        """Counters as a dict: ``rejected``, ``hold_events``, ``switches``, ``limited_steps``, ``leashed_steps``,
+        ``estops``, ``hold``, ``estopped``."""
         return {"rejected": self.rejected, "hold_events": self.hold_events, "switches": self.switches,
-                "limited_steps": self.limited_steps, "estops": self.estops, "hold": self.hold,
-                "estopped": self.estopped}
+                "limited_steps": self.limited_steps, "leashed_steps": self.leashed_steps, "estops": self.estops,
+                "hold": self.hold, "estopped": self.estopped}
 
 
 def _wrap(x: float) -> float:

@@ -235,8 +235,13 @@ class TeleopApp:
                                          description="lead (s)", readout_format=".2f",
                                          style={"description_width": "100px"})
         self.lead_slider.observe(self._on_lead, names="value")
+        leash0 = safety.config.leash if safety is not None else 0.0
+        self.leash_slider = W.FloatSlider(value=min(max(leash0, 0.0), 3.0), min=0.0, max=3.0, step=0.1,
+                                          description="leash (rad)", readout_format=".1f",
+                                          style={"description_width": "100px"})
+        self.leash_slider.observe(self._on_leash, names="value")
         self.widget = W.VBox([
-            W.HBox([self.slider, self.dropdown, self.lead_slider]),
+            W.HBox([self.slider, self.dropdown, self.lead_slider, self.leash_slider]),
             W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button]),
             W.HBox([self.image, W.VBox([self.chart_image, self.legend])]),
             self.status,
@@ -267,6 +272,12 @@ class TeleopApp:
         v = float(change["new"])
         if math.isfinite(v) and 0.0 <= v <= 1.0:
             self.loop.safety.config.lead_s = v
+
+    def _on_leash(self, change: dict[str, Any]) -> None:
+        """The leash slider: how far the goal sent may run from the block (:attr:`SafetyConfig.leash`), 0 = off."""
+        v = float(change["new"])
+        if math.isfinite(v) and v >= 0.0:
+            self.loop.safety.config.leash = v
 
     def _safe(self, action: Any) -> None:
         """Run a button's action; an error goes to the status line, not into the widget's log."""
