@@ -679,6 +679,29 @@ def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: P
         table_iv(tests=1, seconds=1.0, policies=("zero",), out=None, lead_s=-1.0)
 
 
+def test_table_iv_merge_re_measures_one_policy_and_keeps_the_other_rows(tmp_path: Path, capsys):
+    from efold_lib.cli import main
+    from efold_lib.teleop.measure import table_iv, table_iv_markdown
+
+    out = tmp_path / "t.json"
+    first = table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("zero", "random"), out=out)
+    merged = table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("random",), out=out, merge=True)
+    on_disk = json.loads(out.read_text())
+    assert list(on_disk["cells"]) == ["imu/zero", "imu/random"] and on_disk["config"]["policies"] == ["zero", "random"]
+    assert on_disk["cells"]["imu/zero"] == json.loads(json.dumps(first["cells"]["imu/zero"]))  # kept as it was
+    assert on_disk["created"] == first["created"] and list(on_disk["remeasured"]) == ["random"]
+    assert merged["cells"]["imu/random"]["tests"][0]["seed"] == 0
+    assert "Rows of `random` re-measured" in table_iv_markdown([on_disk])
+    with pytest.raises(ValueError, match="cannot merge.*tests 1 .asked 2"):
+        table_iv(tests=2, seconds=0.4, sensors=("imu",), policies=("zero",), out=out, merge=True)
+    with pytest.raises(FileNotFoundError, match="nothing to merge"):
+        table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("zero",), out=tmp_path / "none.json", merge=True)
+    assert json.loads(out.read_text()) == on_disk  # a refused merge leaves the file alone
+    assert main(["teleop-table", "--tests", "1", "--seconds", "0.4", "--sensors", "imu", "--policies", "zero",
+                 "--lead", "0.1", "--merge", "--out", str(out)]) == 2
+    assert "cannot merge" in capsys.readouterr().err
+
+
 def test_lead_effect_pairs_tests_by_seed_and_skips_unmatched_cells():
     from efold_lib.teleop.measure import lead_effect
 

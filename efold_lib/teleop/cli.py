@@ -66,6 +66,9 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out", type=Path, default=None,
                    help="JSON file (default data/results/table4_telemanipulation.json, "
                         "table4_telemanipulation_lead<S>[_leash<R>].json with --lead/--leash)")
+    q.add_argument("--merge", action="store_true",
+                   help="re-measure only --policies in the existing JSON (same tests, seconds, seed, sensors, lead and "
+                        "leash) and keep its other rows")
     q.add_argument("--markdown-only", action="store_true",
                    help="run nothing: render data/results/table4_telemanipulation*.json into table4_telemanipulation.md")
     q.set_defaults(func=_cmd_table)
@@ -133,9 +136,13 @@ def _cmd_table(args: argparse.Namespace) -> int:
     try:
         res = table_iv(tests=args.tests, seconds=args.seconds, sensors=args.sensors, policies=args.policies,
                        seed=args.seed, out=args.out or table_iv_path(args.lead, args.leash), lead_s=args.lead,
-                       leash=args.leash, progress=lambda s: print(s, file=sys.stderr, flush=True))
-    except PolicyLoadError as exc:
+                       leash=args.leash, merge=args.merge, progress=lambda s: print(s, file=sys.stderr, flush=True))
+    except (PolicyLoadError, FileNotFoundError) as exc:
         raise CliError(str(exc).splitlines()[0]) from None
+    except ValueError as exc:
+        if "cannot merge" in str(exc):
+            raise CliError(str(exc).splitlines()[0]) from None
+        raise
     for key, cell in res["cells"].items():
         print(f"{key:24s} mse {cell['mse']['mean']:.4f} +- {cell['mse']['std']:.4f} rad^2  "
               f"vs operator {cell['mse_operator']['mean']:.4f}  "

@@ -140,6 +140,7 @@ def table_iv(
     skip_missing: bool = True,
     lead_s: float = 0.0,
     leash: float = 0.0,
+    merge: bool = False,
 ) -> dict[str, Any]:
     """The paper's Table IV (telemanipulation part) measured with the stand-in operator.
 
@@ -151,9 +152,12 @@ def table_iv(
     ``"missing_policies"`` with the reason instead of failing the table. ``lead_s``: the safety layer's command
     prediction (:attr:`SafetyConfig.lead_s`; 0, the default, is off); with a lead the goal sent runs ahead of the
     operator, so ``mse_operator`` (block vs the operator's true angle) is the number to compare. ``leash``: the
-    goal leash (:attr:`SafetyConfig.leash`, rad; 0 is off).
+    goal leash (:attr:`SafetyConfig.leash`, rad; 0 is off). ``merge``: re-measure only ``policies`` in an existing
+    ``out`` made with the same tests, seconds, seed, sensors, lead and leash; its other cells are kept, and
+    ``"remeasured"`` records when each re-run policy was measured (a mismatched file is an error, never mixed in).
     """
     SafetyConfig(lead_s=lead_s, leash=leash)  # a bad setting fails here, before any policy loads
+    previous = _mergeable(out, tests, seconds, seed, sensors, lead_s, leash) if merge else None
     from efold_lib.env import make_env
     from efold_lib.policies import PolicyLoadError
 
@@ -212,6 +216,19 @@ def table_iv(
         "missing_policies": missing,
         "cells": cells,
     }
+    if previous is not None:
+        redone = set(loaded) | set(missing)
+        kept = {k: v for k, v in previous["cells"].items() if k.split("/", 1)[1] not in redone}
+        result["cells"] = {**kept, **cells}
+        order = [p for p in previous["config"]["policies"] if p not in redone] + list(policies)
+        result["config"]["policies"] = order
+        result["created"] = previous["created"]
+        result["wall_s"] = previous.get("wall_s", math.nan)
+        result["remeasured"] = {**previous.get("remeasured", {}),
+                                **{name: {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                                          "wall_s": time.perf_counter() - t_start} for name in loaded}}
+        result["missing_policies"] = {**{k: v for k, v in previous.get("missing_policies", {}).items()
+                                         if k not in redone}, **missing}
     if out is not None:
         write_json(out, result)
         result["path"] = str(out)
@@ -240,7 +257,9 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
                      + (f" --lead {lead:g}" if lead else "") + (f" --leash {leash:g}" if leash else "")
                      + f" --policies {' '.join(cfg['policies'])}` on {res['machine'].get('platform', '?')} "
                      f"({res['machine'].get('cpus', '?')} CPUs), {res['created']}, {res.get('wall_s', math.nan):.0f} s; "
-                     f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row.")
+                     f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row."
+                     + "".join(f" Rows of `{name}` re-measured {r['created']} (`--merge --policies {name}`)."
+                               for name, r in res.get("remeasured", {}).items()))
     lines += ["",
               "MSE in rad^2 of the wrapped angle error per test, then mean / median / worst over the tests; *vs "
               "operator* compares the robot's block with the operator's true angle (what a lead must be judged by), "
@@ -282,6 +301,23 @@ def _ci(values: Sequence[Any]) -> tuple[float, float]:
 
     a = np.asarray([v for v in values if v is not None], dtype=np.float64)
     return bootstrap_mean_ci(a[np.isfinite(a)])
+
+
+def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, seed: int, sensors: Sequence[str],
+               lead_s: float, leash: float) -> dict[str, Any]:
+    """The existing result in ``out`` that :func:`table_iv` may merge re-measured cells into."""
+    if out is None or not Path(out).exists():
+        raise FileNotFoundError(f"nothing to merge into: {out} does not exist (run the whole table first)")
+    prev = json.loads(Path(out).read_text(encoding="utf-8"))
+    cfg = prev.get("config", {})
+    want = {"tests": int(tests), "seconds": float(seconds), "seed": int(seed), "sensors": list(sensors),
+            "lead_s": float(lead_s), "leash": float(leash)}
+    have = {"tests": cfg.get("tests"), "seconds": cfg.get("seconds"), "seed": cfg.get("seed"),
+            "sensors": cfg.get("sensors"), "lead_s": float(cfg.get("lead_s", 0.0)), "leash": float(cfg.get("leash", 0.0))}
+    if have != want:
+        diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
+        raise ValueError(f"cannot merge into {out}: it was measured with {diff}")
+    return prev
 
 
 def _setting(res: dict[str, Any]) -> tuple[float, float]:
