@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from efold_lib.evaluate import json_safe
+from efold_lib.metrics import bootstrap_mean_ci
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.teleop.loop import MonotonicClock, TeleopLoop
 from efold_lib.teleop.operator import StandInOperator
@@ -237,9 +238,14 @@ def table_iv(
     return result
 
 
-def _stats(values: Sequence[Any]) -> tuple[float, float, float]:
+def _finite(values: Sequence[Any]) -> np.ndarray:
+    """The finite numbers among ``values`` (``None`` and NaN left out: a test that has no value)."""
     a = np.asarray([v for v in values if v is not None], dtype=np.float64)
-    a = a[np.isfinite(a)]
+    return a[np.isfinite(a)]
+
+
+def _stats(values: Sequence[Any]) -> tuple[float, float, float]:
+    a = _finite(values)
     if not a.size:
         return math.nan, math.nan, math.nan
     return float(a.mean()), float(np.median(a)), float(a.max())
@@ -271,8 +277,9 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
               "*95 % CI*: percentile bootstrap of the mean over the tests (metrics.bootstrap_mean_ci). Leash: the goal "
               "sent stays this close to the block (SafetyConfig.leash; 0: off).",
               "",
-              "| sensor | policy | lead (s) | leash (rad) | tests | MSE vs operator mean / median / worst | 95 % CI of the mean | "
-              "MSE vs goal (mean) | saturation % | drops | tipped | lag (s) | loop p50 / p99 (ms) |",
+              "| sensor | policy | lead (s) | leash (rad) | tests | MSE vs operator mean / median / worst | "
+              "95 % CI of the mean | MSE vs goal (mean) | saturation % | drops | tipped | lag (s) | "
+              "loop p50 / p99 (ms) |",
               "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---|"]
     for res in results:
         lead, leash = _setting(res)
@@ -286,21 +293,14 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             p50 = _stats([t.get("loop_ms_p50") for t in tests])[0]
             p99 = _stats([t.get("loop_ms_p99") for t in tests])[0]
             tips = cell.get("tips", "n/a")  # tables from before the loop stopped on a turned-over block: not counted
-            lo, hi = _ci([t.get("mse_operator") for t in tests])
-            lines.append(f"| {sensor} | {policy} | {lead:g} | {leash:g} | {len(tests)} | {op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | "
-                         f"{lo:.4f} - {hi:.4f} | {goal_mean:.4f} | {sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | "
-                         f"{p50:.2f} / {p99:.2f} |")
+            lo, hi = bootstrap_mean_ci(_finite([t.get("mse_operator") for t in tests]))
+            lines.append(f"| {sensor} | {policy} | {lead:g} | {leash:g} | {len(tests)} | "
+                         f"{op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | {lo:.4f} - {hi:.4f} | {goal_mean:.4f} | "
+                         f"{sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
     lines += _lead_effect_lines(results)
     lines += ["", f"The paper's best human-online MSE (dense policy + camera, a person operating): "
                   f"{PAPER_BEST_HUMAN_ONLINE_MSE} (transcribed from the paper)."]
     return "\n".join(lines) + "\n"
-
-
-def _ci(values: Sequence[Any]) -> tuple[float, float]:
-    from efold_lib.metrics import bootstrap_mean_ci
-
-    a = np.asarray([v for v in values if v is not None], dtype=np.float64)
-    return bootstrap_mean_ci(a[np.isfinite(a)])
 
 
 def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, seed: int, sensors: Sequence[str],
@@ -313,7 +313,8 @@ def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, s
     want = {"tests": int(tests), "seconds": float(seconds), "seed": int(seed), "sensors": list(sensors),
             "lead_s": float(lead_s), "leash": float(leash)}
     have = {"tests": cfg.get("tests"), "seconds": cfg.get("seconds"), "seed": cfg.get("seed"),
-            "sensors": cfg.get("sensors"), "lead_s": float(cfg.get("lead_s", 0.0)), "leash": float(cfg.get("leash", 0.0))}
+            "sensors": cfg.get("sensors"), "lead_s": float(cfg.get("lead_s", 0.0)),
+            "leash": float(cfg.get("leash", 0.0))}
     if have != want:
         diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
         raise ValueError(f"cannot merge into {out}: it was measured with {diff}")
@@ -349,8 +350,6 @@ def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 continue
             d = np.array([b - a for a, b in pairs])
             sensor, policy = key.split("/", 1)
-            from efold_lib.metrics import bootstrap_mean_ci
-
             rows.append({"sensor": sensor, "policy": policy, "lead_s": lead, "leash": leash, "tests": len(pairs),
                          "mean_change": float(d.mean()), "ci": bootstrap_mean_ci(d),
                          "better": int((d < 0).sum()), "worse": int((d > 0).sum())})
@@ -367,7 +366,8 @@ def _lead_effect_lines(results: Sequence[dict[str, Any]]) -> list[str]:
              "|---|---|---:|---:|---:|---:|---|---|"]
     for r in rows:
         lines.append(f"| {r['sensor']} | {r['policy']} | {r['lead_s']:g} | {r['leash']:g} | {r['tests']} | "
-                     f"{r['mean_change']:+.4f} | {r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | {r['better']} / {r['worse']} |")
+                     f"{r['mean_change']:+.4f} | {r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | "
+                     f"{r['better']} / {r['worse']} |")
     return lines
 
 
