@@ -312,9 +312,7 @@ def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, s
     cfg = prev.get("config", {})
     want = {"tests": int(tests), "seconds": float(seconds), "seed": int(seed), "sensors": list(sensors),
             "lead_s": float(lead_s), "leash": float(leash)}
-    have = {"tests": cfg.get("tests"), "seconds": cfg.get("seconds"), "seed": cfg.get("seed"),
-            "sensors": cfg.get("sensors"), "lead_s": float(cfg.get("lead_s", 0.0)),
-            "leash": float(cfg.get("leash", 0.0))}
+    have = {**{k: cfg.get(k) for k in want}, **dict(zip(("lead_s", "leash"), _setting(prev)))}
     if have != want:
         diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
         raise ValueError(f"cannot merge into {out}: it was measured with {diff}")
@@ -342,10 +340,9 @@ def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             ref = next((b["cells"][key] for b in base if key in b["cells"]), None)
             if ref is None:
                 continue
-            before = {t["seed"]: t.get("mse_operator") for t in ref["tests"] if "seed" in t}
-            pairs = [(before[t["seed"]], t.get("mse_operator")) for t in cell["tests"]
-                     if t.get("seed") in before and before[t["seed"]] is not None and t.get("mse_operator") is not None]
-            pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b)]
+            before = {t.get("seed"): t.get("mse_operator") for t in ref["tests"]}
+            pairs = [(before.get(t.get("seed")), t.get("mse_operator")) for t in cell["tests"]]
+            pairs = [(a, b) for a, b in pairs if _finite([a, b]).size == 2]
             if len(pairs) < 2:
                 continue
             d = np.array([b - a for a, b in pairs])

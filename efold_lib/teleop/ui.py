@@ -269,15 +269,17 @@ class TeleopApp:
 
     def _on_lead(self, change: dict[str, Any]) -> None:
         """The lead slider: the safety layer's command prediction (:attr:`SafetyConfig.lead_s`), 0 = off."""
-        v = float(change["new"])
-        if math.isfinite(v) and 0.0 <= v <= 1.0:
-            self.loop.safety.config.lead_s = v
+        self._set_safety("lead_s", change["new"], 1.0)
 
     def _on_leash(self, change: dict[str, Any]) -> None:
         """The leash slider: how far the goal sent may run from the block (:attr:`SafetyConfig.leash`), 0 = off."""
-        v = float(change["new"])
-        if math.isfinite(v) and v >= 0.0:
-            self.loop.safety.config.leash = v
+        self._set_safety("leash", change["new"], math.inf)
+
+    def _set_safety(self, name: str, value: Any, upper: float) -> None:
+        """Set one safety setting from a slider, if it is a finite number in [0, ``upper``]."""
+        v = float(value)
+        if math.isfinite(v) and 0.0 <= v <= upper:
+            setattr(self.loop.safety.config, name, v)
 
     def _safe(self, action: Any) -> None:
         """Run a button's action; an error goes to the status line, not into the widget's log."""
