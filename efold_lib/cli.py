@@ -96,6 +96,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=_positive_int, default=None,
                    help="minibatch of each gradient step (default 256, the recipe; upstream's MPI workers average "
                         "their gradients, so N workers act like a batch of 256*N); a resume may change it")
+    p.add_argument("--action-l2", type=nonneg_float, default=None,
+                   help="weight of the actor's mean(a^2) penalty (default 1, the recipe); larger: fewer saturated "
+                        "commands, less energy, slower; a resume may change it")
     p.add_argument("--keep-top", type=_nonneg_int, default=None,
                    help="keep the policies of this many best-validated epochs in top/ (default 5; 0: none)")
     p.add_argument("--goals", choices=["human", "upstream", "mixed"], default="human",
@@ -170,6 +173,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 cfg.learning_rate = args.learning_rate
             if args.batch_size is not None:
                 cfg.batch_size = args.batch_size
+            if args.action_l2 is not None:
+                cfg.action_l2 = args.action_l2
             if args.keep_top is not None:
                 cfg.keep_top = args.keep_top
             if args.dense_scale is not None:

@@ -128,7 +128,8 @@ class TrainConfig:
     random_eps: float = 0.3
     """Probability of a uniform random action instead of the noisy policy action."""
     action_l2: float = 1.0
-    """Weight of the actor's ``mean(a^2)`` penalty."""
+    """Weight of the actor's ``mean(a^2)`` penalty (the public HER recipe's ``action_l2``; actions in [-1, 1]).
+    Larger values trade tracking speed for fewer saturated commands and less energy; a resume may change it."""
     her_k: int = 4
     """Relabelled goals per real transition (HER ``future``)."""
     clip_obs: float = 200.0
@@ -241,6 +242,9 @@ class TrainConfig:
         if not (math.isfinite(self.dense_scale) and self.dense_scale > 0 and math.isfinite(self.dense_bonus)):
             raise ValueError(f"dense_scale must be finite and > 0 and dense_bonus finite, got {self.dense_scale!r}, "
                              f"{self.dense_bonus!r}")
+        if not (isinstance(self.action_l2, (int, float)) and not isinstance(self.action_l2, bool)
+                and math.isfinite(self.action_l2) and self.action_l2 >= 0):
+            raise ValueError(f"action_l2 must be a finite number >= 0, got {self.action_l2!r}")
         if self.episodes_per_cycle % self.n_envs:
             raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
                              f"({self.n_envs})")
@@ -1082,7 +1086,7 @@ def curve_name(cfg: dict[str, Any]) -> str:
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
-    ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
+    ``_bs<N>`` when the minibatch is not the recipe's 256, ``_al2<w>`` when the actor's action penalty is not 1, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
     reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
     normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
     ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
@@ -1104,6 +1108,9 @@ def curve_name(cfg: dict[str, Any]) -> str:
     batch = int(cfg.get("batch_size", TrainConfig.batch_size))
     if batch != TrainConfig.batch_size:
         tail += f"_bs{batch}"
+    l2 = float(cfg.get("action_l2", TrainConfig.action_l2))
+    if l2 != TrainConfig.action_l2:
+        tail += f"_al2{l2:g}"
     if cfg["reward"] == "dense":
         scale = float(cfg.get("dense_scale", TrainConfig.dense_scale))
         bonus = float(cfg.get("dense_bonus", TrainConfig.dense_bonus))

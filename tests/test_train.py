@@ -183,6 +183,15 @@ def test_action_l2_penalty_shrinks_actions():
     assert mean_abs_action(100.0) < 0.5 * mean_abs_action(0.0)
 
 
+def test_action_l2_is_validated_and_reaches_the_model():
+    for bad in (-1.0, math.nan, math.inf, "2", True):
+        with pytest.raises(ValueError, match="action_l2"):
+            TrainConfig(action_l2=bad).validate()
+    TrainConfig(action_l2=0.0).validate()
+    _, _, model = _model(action_l2=3.0)
+    assert model.action_l2 == 3.0
+
+
 def test_critic_target_clip_follows_the_recipe_or_the_return_range():
     _, venv, model = _model(reward="sparse")
     assert model.q_clip == pytest.approx((-1 / (1 - 0.98), 0.0))
@@ -301,6 +310,8 @@ def test_curve_names_tell_the_variants_apart():
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
     assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
+    assert (name(reward="sparse", human_goals=False, learning_rate=1e-4, action_l2=3.0)
+            == "ddpg_sparse_seed0_upstream_goals_lr1e-04_al23")
     assert (name(reward="dense", dense_scale=1 / math.pi, dense_bonus=0.0)
             == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0")
     assert name(reward="sparse", dense_scale=0.5, goal_stats="desired") == "ddpg_sparse_seed0"  # dense-only settings
@@ -463,6 +474,11 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert [(c.seed, c.learning_rate, c.keep_top, c.batch_size) for c in seen] == [(0, 3e-4, 0, 1024), (1, 3e-4, 0, 1024)]
     assert main(["train", "--out", str(tmp_path), "--learning-rate", "-1"]) == 2
     assert main(["train", "--out", str(tmp_path), "--batch-size", "0"]) == 2
+    seen.clear()
+    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--action-l2", "3", "--no-progress"]) == 0
+    assert [c.action_l2 for c in seen] == [3.0]
+    for bad in ("-1", "nan", "inf", "x"):
+        assert main(["train", "--out", str(tmp_path), "--action-l2", bad]) == 2
     seen.clear()
     assert main(["train", "--reward", "dense", "--out", str(tmp_path), "--dense-scale", "0.5", "--dense-bonus", "0",
                  "--no-progress"]) == 0
