@@ -970,6 +970,113 @@ def rank_policies(
     return rows
 
 
+SCREEN_SEED = 50_000
+"""First seed of :func:`screen_policies`: apart from training's validation (10_000), the tables (20_000) and the
+selection set (30_000), so a policy that passes the screen is still scored on unseen trials by the tables."""
+
+
+@dataclass
+class ScreenGate:
+    """What a candidate must show on the screen to qualify (issue 4's targets, on the screen's own seeds)."""
+
+    beat_reference_mse: bool = True
+    """Sinusoid MSE below the reference policy's (measured in the same call, same seeds) in every condition."""
+    beat_reference_latency: bool = True
+    """Sinusoid |latency| below the reference policy's in every condition."""
+    saturation_max_pct: float = 5.0
+    """Sinusoid saturation (% of actuator-steps with |a| >= 0.99) at most this in every condition."""
+    settle_max_steps: float = 15.0
+    """Mean step settling time (steps from the onset) at most this."""
+    overshoot_max_pct: float = 2.0
+    """Mean |step overshoot| (%) at most this."""
+    ess_max_pct: float = 1.0
+    """Mean |steady-state error| (%) at most this."""
+    max_drops: int = 0
+    """Dropped blocks allowed over all screen trials (sinusoid and step)."""
+
+
+def _screen_row(policy: PolicySpec, sinusoid_trials: int, step_trials: int, seed: int, workers: int,
+                progress: bool) -> dict[str, Any]:
+    sin = sinusoid_protocol(policy, trials=sinusoid_trials, seed=seed, workers=workers, progress=progress)
+    stp = step_protocol(policy, trials=step_trials, seed=seed, workers=workers, progress=progress)
+    return {
+        "policy": policy_label(policy),
+        "sinusoid": [{"alpha": c.alpha, "omega": c.omega, "mse": c.mse["mean"], "latency_steps": c.latency_steps["mean"],
+                      "saturation_pct": c.saturation_pct["mean"], "drops": c.drops} for c in sin.conditions],
+        "step": {"tst_steps": stp.tst_steps["mean"], "overshoot_pct": stp.overshoot_pct["mean"],
+                 "ess_pct": stp.ess_pct["mean"], "settled_fraction": stp.settled_fraction, "drops": stp.drops},
+    }
+
+
+def _screen_failures(row: dict[str, Any], ref: dict[str, Any] | None, gate: ScreenGate) -> list[str]:
+    """The gate's conditions ``row`` misses, one short reason each (empty: it qualifies)."""
+    out = []
+    drops = sum(c["drops"] for c in row["sinusoid"]) + row["step"]["drops"]
+    if drops > gate.max_drops:
+        out.append(f"{drops} drops")
+    for i, c in enumerate(row["sinusoid"]):
+        cell = f"({c['alpha']:g}, {c['omega']:g})"
+        if c["mse"] is None:
+            out.append(f"no completed sinusoid trial at {cell}")
+            continue
+        if ref is not None:
+            r = ref["sinusoid"][i]
+            if gate.beat_reference_mse and r["mse"] is not None and not c["mse"] < r["mse"]:
+                out.append(f"MSE {c['mse']:.4f} >= reference {r['mse']:.4f} at {cell}")
+            if (gate.beat_reference_latency and r["latency_steps"] is not None
+                    and not abs(c["latency_steps"]) < abs(r["latency_steps"])):
+                out.append(f"|L| {abs(c['latency_steps']):.2f} >= reference {abs(r['latency_steps']):.2f} at {cell}")
+        if c["saturation_pct"] > gate.saturation_max_pct:
+            out.append(f"saturation {c['saturation_pct']:.2f} % > {gate.saturation_max_pct:g} % at {cell}")
+    st = row["step"]
+    if st["tst_steps"] is None or st["settled_fraction"] < 1.0:
+        out.append(f"settled {st['settled_fraction']:.0%} of step trials")
+    elif st["tst_steps"] > gate.settle_max_steps:
+        out.append(f"t_st {st['tst_steps']:.1f} > {gate.settle_max_steps:g} steps")
+    if st["overshoot_pct"] is None or abs(st["overshoot_pct"]) > gate.overshoot_max_pct:
+        out.append(f"|OS| {abs(st['overshoot_pct'] or math.nan):.2f} % > {gate.overshoot_max_pct:g} %")
+    if st["ess_pct"] is None or abs(st["ess_pct"]) > gate.ess_max_pct:
+        out.append(f"|e_ss| {abs(st['ess_pct'] or math.nan):.2f} % > {gate.ess_max_pct:g} %")
+    return out
+
+
+def screen_policies(
+    candidates: Sequence[PolicySpec], reference: PolicySpec | None = "efold-authors", sinusoid_trials: int = 10,
+    step_trials: int = 50, seed: int = SCREEN_SEED, gate: ScreenGate | None = None, workers: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """A pre-declared gate for picking a policy: short sinusoid and step runs on seeds no table uses.
+
+    Every candidate and the ``reference`` (``None``: no comparison) run ``sinusoid_trials`` trials per sinusoid
+    condition and ``step_trials`` step trials from ``seed``; a candidate *passes* when it meets every limit of
+    ``gate`` (:class:`ScreenGate`). The point is to fix the rule before looking: the tables' seeds (20_000) stay
+    unseen, so the tables measure the pick rather than confirm it. Returns ``{"gate", "seed", "reference",
+    "candidates": [{policy, epoch, sinusoid: [...], step: {...}, passed, failures}], "passed": [labels]}``.
+    """
+    from efold_lib.policies import load_policy
+
+    if not candidates:
+        raise ValueError("no candidates to screen")
+    gate = ScreenGate() if gate is None else gate
+    _check_trials(sinusoid_trials, "sinusoid_trials")
+    _check_trials(step_trials, "step_trials")
+    ref = None if reference is None else _screen_row(reference, sinusoid_trials, step_trials, seed, workers, progress)
+    rows = []
+    for cand in candidates:
+        pol = load_policy(cand) if isinstance(cand, (str, os.PathLike)) else cand
+        meta = getattr(pol, "metadata", {}) or {}
+        meta = meta.get("metadata", meta)
+        row = _screen_row(cand, sinusoid_trials, step_trials, seed, workers, progress)
+        row["epoch"] = meta.get("epoch")
+        row["failures"] = _screen_failures(row, ref, gate)
+        row["passed"] = not row["failures"]
+        rows.append(row)
+    return json_safe({"what": "screen: sinusoid and step trials on seeds no table uses, against a gate fixed "
+                              "before the run", "gate": asdict(gate), "seed": int(seed),
+                      "sinusoid_trials": int(sinusoid_trials), "step_trials": int(step_trials), "reference": ref,
+                      "candidates": rows, "passed": [r["policy"] for r in rows if r["passed"]]})
+
+
 def evaluate_policy(
     policy: PolicySpec,
     protocols: Sequence[str] = PROTOCOLS,
@@ -1284,6 +1391,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.rank:
         return _cmd_rank(args)
+    if args.screen:
+        return _cmd_screen(args)
+    if args.reference is not None:
+        raise CliError("--reference goes with --screen")
     protocol = args.protocol or "all"
     if protocol not in (*PROTOCOLS, "all"):
         raise CliError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}, all")
@@ -1318,6 +1429,25 @@ def _cmd_rank(args: argparse.Namespace) -> int:
     ranking = rank_policies(args.rank, protocol=protocol, trials=trials, seed=seed, workers=workers,
                             engine=args.engine, ray_address=args.ray_address, progress=not args.no_progress)
     _write_json_cli({"ranking": ranking, "machine": machine_info()}, args.json)
+    return 0
+
+
+def _cmd_screen(args: argparse.Namespace) -> int:
+    from efold_lib.cli import CliError
+
+    if args.protocol is not None or args.trials is not None:
+        raise CliError("--screen runs its own sinusoid and step trials; use --sinusoid-trials / --step-trials")
+    seed = _int_arg(args.seed, "--seed", 0) if args.seed is not None else SCREEN_SEED
+    workers = _int_arg(args.workers, "--workers", 1)
+    sin_n = _int_arg(args.sinusoid_trials, "--sinusoid-trials", 1)
+    step_n = _int_arg(args.step_trials, "--step-trials", 1)
+    reference = None if args.reference in ("none", "") else (args.reference or "efold-authors")
+    for spec in [*args.screen, *([reference] if reference else [])]:
+        _load_policy_cli(spec)
+    data = screen_policies(args.screen, reference=reference, sinusoid_trials=sin_n, step_trials=step_n, seed=seed,
+                           workers=workers, progress=not args.no_progress)
+    data["machine"] = machine_info()
+    _write_json_cli(data, args.json)
     return 0
 
 
@@ -1400,6 +1530,13 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     who.add_argument("--rank", nargs="+", metavar="POLICY",
                      help="rank several policies (e.g. a run's top/epoch_* folders) on one selection set of "
                           f"validation (default) or standard trials; default seed {SELECTION_SEED}, 150 trials")
+    who.add_argument("--screen", nargs="+", metavar="POLICY",
+                     help="screen several policies against the targets' gate (sinusoid and step trials, seed "
+                          f"{SCREEN_SEED} by default, MSE and |latency| against --reference); see screen_policies")
+    p.add_argument("--reference", default=None,
+                   help="with --screen: the policy to beat (default efold-authors; 'none': no comparison)")
+    p.add_argument("--sinusoid-trials", default="10", help="with --screen: trials per sinusoid condition (default 10)")
+    p.add_argument("--step-trials", default="50", help="with --screen: step trials (default 50)")
     p.add_argument("--protocol", default=None,
                    help="sinusoid | step | validation | standard | all (default all; with --rank: validation)")
     p.add_argument("--trials", default=None,

@@ -190,7 +190,56 @@ def test_rank_policies_orders_candidates_on_one_selection_set(authors, capsys) -
     assert [r["policy"] for r in ranking][-1] == "zero" and ranking[0]["protocol"] == "standard"
 
 
+def _screen_row(mse=(0.02, 0.01, 0.1, 0.03), lat=(-2.0, -2.0, -4.0, -3.0), sat=(2.0, 2.0, 4.0, 3.0), drops=0,
+                tst=10.0, os_pct=1.0, ess=0.1, settled=1.0) -> dict:
+    cells = [(0.5, 0.1), (0.5, 0.05), (1.0, 0.1), (1.0, 0.05)]
+    return {"sinusoid": [{"alpha": a, "omega": w, "mse": m, "latency_steps": L, "saturation_pct": q, "drops": 0}
+                         for (a, w), m, L, q in zip(cells, mse, lat, sat)],
+            "step": {"tst_steps": tst, "overshoot_pct": os_pct, "ess_pct": ess, "settled_fraction": settled,
+                     "drops": drops}}
+
+
+def test_screen_gate_names_every_missed_limit() -> None:
+    gate = ev.ScreenGate()
+    ref = _screen_row(mse=(0.024, 0.011, 0.15, 0.04), lat=(-2.4, -2.4, -4.8, -4.0))
+    assert ev._screen_failures(_screen_row(), ref, gate) == []
+    assert ev._screen_failures(_screen_row(), None, gate) == []  # no reference: only the absolute limits
+    worse = _screen_row(mse=(0.03, 0.01, 0.1, 0.03), lat=(-2.0, -3.0, -4.0, -3.0), sat=(2.0, 2.0, 5.01, 3.0),
+                        drops=1, tst=16.0, os_pct=-2.5, ess=1.2)
+    fails = ev._screen_failures(worse, ref, gate)
+    assert len(fails) == 7, fails
+    assert any("MSE 0.0300 >= reference 0.0240 at (0.5, 0.1)" in f for f in fails)
+    assert any("|L| 3.00 >= reference 2.40 at (0.5, 0.05)" in f for f in fails)
+    assert any("saturation 5.01 % > 5 % at (1, 0.1)" in f for f in fails)
+    assert "1 drops" in fails and "t_st 16.0 > 15 steps" in fails
+    assert "|OS| 2.50 % > 2 %" in fails and "|e_ss| 1.20 % > 1 %" in fails
+    assert ev._screen_failures(_screen_row(settled=0.9), ref, gate) == ["settled 90% of step trials"]
+    loose = ev.ScreenGate(beat_reference_mse=False, beat_reference_latency=False, saturation_max_pct=6.0,
+                          settle_max_steps=20.0, overshoot_max_pct=3.0, ess_max_pct=2.0, max_drops=1)
+    assert ev._screen_failures(worse, ref, loose) == []
+
+
+def test_screen_policies_runs_both_protocols_on_the_screen_seeds(authors, capsys) -> None:
+    res = ev.screen_policies(["zero"], reference=authors, sinusoid_trials=1, step_trials=2, progress=False)
+    assert res["seed"] == ev.SCREEN_SEED and res["passed"] == []
+    zero = res["candidates"][0]
+    assert zero["policy"] == "zero" and not zero["passed"]
+    assert any(f.startswith("MSE") for f in zero["failures"])  # zero actions do not track a sinusoid
+    same = ev.step_protocol(authors, trials=2, seed=ev.SCREEN_SEED, progress=False)
+    assert res["reference"]["step"]["overshoot_pct"] == pytest.approx(same.overshoot_pct["mean"])
+    with pytest.raises(ValueError, match="no candidates"):
+        ev.screen_policies([])
+    assert main(["evaluate", "--screen", "zero", "--reference", "none", "--sinusoid-trials", "1", "--step-trials",
+                 "1", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reference"] is None and out["candidates"][0]["step"]["drops"] >= 0 and "machine" in out
+
+
 @pytest.mark.parametrize("argv, fragment", [
+    (["evaluate", "--screen", "zero", "--trials", "3"], "--sinusoid-trials"),
+    (["evaluate", "--screen", "zero", "/no/such/policy"], "unknown policy"),
+    (["evaluate", "--screen", "zero", "--step-trials", "0"], "--step-trials"),
+    (["evaluate", "--policy", "zero", "--reference", "zero"], "--reference goes with --screen"),
     (["evaluate", "--rank", "zero", "/no/such/policy"], "unknown policy"),
     (["evaluate", "--rank", "zero", "--protocol", "sinusoid"], "validation or standard"),
     (["evaluate", "--policy", AUTHORS, "--protocol", "bogus"], "unknown protocol"),
