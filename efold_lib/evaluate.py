@@ -935,6 +935,15 @@ SELECTION_SEED = 30_000
 test protocols (20_000 ...), so a checkpoint picked on it is still scored on unseen trials by the tables."""
 
 
+def _trainer_metadata(policy: PolicySpec) -> dict[str, Any]:
+    """What the trainer wrote about a policy (epoch, validation, ...): the sidecar's ``metadata``; ``{}`` if none."""
+    from efold_lib.policies import load_policy
+
+    pol = load_policy(policy) if isinstance(policy, (str, os.PathLike)) else policy
+    meta = getattr(pol, "metadata", {}) or {}
+    return meta.get("metadata", meta)  # a shipped policy: the sidecar, whose "metadata" the trainer wrote
+
+
 def rank_policies(
     candidates: Sequence[PolicySpec], protocol: str = "validation", trials: int = 150, seed: int = SELECTION_SEED,
     workers: int = 1, engine: str = "local", ray_address: str | None = None, progress: bool = True,
@@ -947,17 +956,13 @@ def rank_policies(
     success@0.05, then fewer drops. Each row: ``{rank, policy, epoch, training_success_01, success_rate_0.1,
     success_rate_0.05, drops, trials}``; ``epoch`` and ``training_success_01`` come from the sidecar when present.
     """
-    from efold_lib.policies import load_policy
-
     if protocol not in ("validation", "standard"):
         raise ValueError(f"rank_policies ranks on validation or standard, got {protocol!r}")
     if not candidates:
         raise ValueError("no candidates to rank")
     rows = []
     for cand in candidates:
-        pol = load_policy(cand) if isinstance(cand, (str, os.PathLike)) else cand
-        meta = getattr(pol, "metadata", {}) or {}
-        meta = meta.get("metadata", meta)  # a shipped policy: the sidecar, whose "metadata" the trainer wrote
+        meta = _trainer_metadata(cand)
         res = run_protocol(cand, protocol, trials=trials, seed=seed, workers=workers, engine=engine,
                            ray_address=ray_address, progress=progress)
         rows.append({"policy": policy_label(cand), "epoch": meta.get("epoch"),
@@ -1053,8 +1058,6 @@ def screen_policies(
     unseen, so the tables measure the pick rather than confirm it. Returns ``{"gate", "seed", "reference",
     "candidates": [{policy, epoch, sinusoid: [...], step: {...}, passed, failures}], "passed": [labels]}``.
     """
-    from efold_lib.policies import load_policy
-
     if not candidates:
         raise ValueError("no candidates to screen")
     gate = ScreenGate() if gate is None else gate
@@ -1063,11 +1066,8 @@ def screen_policies(
     ref = None if reference is None else _screen_row(reference, sinusoid_trials, step_trials, seed, workers, progress)
     rows = []
     for cand in candidates:
-        pol = load_policy(cand) if isinstance(cand, (str, os.PathLike)) else cand
-        meta = getattr(pol, "metadata", {}) or {}
-        meta = meta.get("metadata", meta)
         row = _screen_row(cand, sinusoid_trials, step_trials, seed, workers, progress)
-        row["epoch"] = meta.get("epoch")
+        row["epoch"] = _trainer_metadata(cand).get("epoch")
         row["failures"] = _screen_failures(row, ref, gate)
         row["passed"] = not row["failures"]
         rows.append(row)
