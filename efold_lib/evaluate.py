@@ -1038,10 +1038,10 @@ def _screen_failures(row: dict[str, Any], ref: dict[str, Any] | None, gate: Scre
         out.append(f"settled {st['settled_fraction']:.0%} of step trials")
     elif st["tst_steps"] > gate.settle_max_steps:
         out.append(f"t_st {st['tst_steps']:.1f} > {gate.settle_max_steps:g} steps")
-    if st["overshoot_pct"] is None or abs(st["overshoot_pct"]) > gate.overshoot_max_pct:
-        out.append(f"|OS| {abs(st['overshoot_pct'] or math.nan):.2f} % > {gate.overshoot_max_pct:g} %")
-    if st["ess_pct"] is None or abs(st["ess_pct"]) > gate.ess_max_pct:
-        out.append(f"|e_ss| {abs(st['ess_pct'] or math.nan):.2f} % > {gate.ess_max_pct:g} %")
+    for name, key, limit in (("|OS|", "overshoot_pct", gate.overshoot_max_pct), ("|e_ss|", "ess_pct", gate.ess_max_pct)):
+        value = math.nan if st[key] is None else abs(st[key])
+        if not value <= limit:  # a missing value (no completed trial) fails too
+            out.append(f"{name} {value:.2f} % > {limit:g} %")
     return out
 
 

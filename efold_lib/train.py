@@ -1086,8 +1086,8 @@ def curve_name(cfg: dict[str, Any]) -> str:
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
-    ``_bs<N>`` when the minibatch is not the recipe's 256, ``_al2<w>`` when the actor's action penalty is not 1, and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose
-    reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
+    ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_al2<w>`` when the actor's action penalty is not 1,
+    and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
     normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
     ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
     ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``), and ``_mixed_goals<F>``

@@ -124,7 +124,8 @@ def _round(x: Any) -> Any:
 def _cmd_table(args: argparse.Namespace) -> int:
     from efold_lib.cli import CliError
     from efold_lib.policies import PolicyLoadError
-    from efold_lib.teleop.measure import TABLE_IV_DEFAULT, table_iv, table_iv_path, write_table_iv_markdown
+    from efold_lib.teleop.measure import (TABLE_IV_DEFAULT, MergeError, table_iv, table_iv_path,
+                                          write_table_iv_markdown)
 
     if args.markdown_only:
         try:
@@ -137,12 +138,8 @@ def _cmd_table(args: argparse.Namespace) -> int:
         res = table_iv(tests=args.tests, seconds=args.seconds, sensors=args.sensors, policies=args.policies,
                        seed=args.seed, out=args.out or table_iv_path(args.lead, args.leash), lead_s=args.lead,
                        leash=args.leash, merge=args.merge, progress=lambda s: print(s, file=sys.stderr, flush=True))
-    except (PolicyLoadError, FileNotFoundError) as exc:
+    except (PolicyLoadError, FileNotFoundError, MergeError) as exc:
         raise CliError(str(exc).splitlines()[0]) from None
-    except ValueError as exc:
-        if "cannot merge" in str(exc):
-            raise CliError(str(exc).splitlines()[0]) from None
-        raise
     for key, cell in res["cells"].items():
         print(f"{key:24s} mse {cell['mse']['mean']:.4f} +- {cell['mse']['std']:.4f} rad^2  "
               f"vs operator {cell['mse_operator']['mean']:.4f}  "

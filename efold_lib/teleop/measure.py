@@ -303,6 +303,10 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+class MergeError(ValueError):
+    """``table_iv(merge=True)`` cannot merge into ``out``: it was measured with other settings."""
+
+
 def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, seed: int, sensors: Sequence[str],
                lead_s: float, leash: float) -> dict[str, Any]:
     """The existing result in ``out`` that :func:`table_iv` may merge re-measured cells into."""
@@ -315,7 +319,7 @@ def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, s
     have = {**{k: cfg.get(k) for k in want}, **dict(zip(("lead_s", "leash"), _setting(prev)))}
     if have != want:
         diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
-        raise ValueError(f"cannot merge into {out}: it was measured with {diff}")
+        raise MergeError(f"cannot merge into {out}: it was measured with {diff}")
     return prev
 
 
