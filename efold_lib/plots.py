@@ -4,7 +4,12 @@
   rotation error, evaluated by the environments' own ``compute_reward``;
 * :func:`plot_tracking` -- block angle and end-effect goal against time for a
   :class:`efold_lib.evaluate.Rollout`;
-* :func:`frame_strip` -- a row of rendered frames.
+* :func:`frame_strip` -- a row of rendered frames;
+* :func:`show_figure` -- display a figure in a notebook with alt text.
+
+:data:`PALETTE` holds the one set of colours for block angle, goal, operator and HOLD: the
+live strip chart of the teleoperation app (:func:`rgb`) and every matplotlib plot of the
+notebooks draw with it, so the block is the same colour everywhere.
 
 Every helper returns what it drew on (a ``Figure`` or an ``Axes``) and never
 calls ``plt.show()``, so the caller decides what to display or save.
@@ -45,10 +50,55 @@ if TYPE_CHECKING:
     from efold_lib.env import EfoldBlockEnv
     from efold_lib.evaluate import Rollout
 
-__all__ = ["frame_strip", "plot_rewards_vs_error", "plot_tracking"]
+__all__ = ["PALETTE", "frame_strip", "plot_rewards_vs_error", "plot_tracking", "rgb", "show_figure"]
 
 GOAL_LABEL = "goal (end effect)"
 ANGLE_LABEL = "block angle"
+
+#: Colours of the quantities every plot shares (hex RGB): the robot's block angle, the goal sent, the operator's
+#: block (true angle or reading) and the HOLD shading.
+PALETTE: dict[str, str] = {"block": "#1f77b4", "goal": "#ff7f0e", "operator": "#969696", "hold": "#ebebeb"}
+
+
+def rgb(name: str) -> np.ndarray:
+    """The colour ``PALETTE[name]`` as RGB uint8 (3,), for images drawn with NumPy."""
+    if name not in PALETTE:
+        raise ValueError(f"no colour {name!r} in the palette; use one of {', '.join(PALETTE)}")
+    h = PALETTE[name].lstrip("#")
+    return np.array([int(h[i:i + 2], 16) for i in (0, 2, 4)], dtype=np.uint8)
+
+
+def figure_bundle(fig: Figure, alt: str, dpi: int = 100) -> dict[str, str]:
+    """A notebook display bundle of ``fig``: an HTML ``<img>`` with ``alt`` text, the PNG, and ``alt`` as plain text.
+
+    JupyterLab shows the HTML (a PNG output alone gets no alt attribute there); text front ends show ``alt``.
+    """
+    import base64
+    import html
+    import io
+
+    if not isinstance(alt, str) or not alt.strip():
+        raise ValueError("a figure needs a non-empty alt text that says what it shows")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    b64 = base64.b64encode(buf.getvalue()).decode("ascii")
+    text = " ".join(alt.split())
+    tag = f'<img src="data:image/png;base64,{b64}" alt="{html.escape(text, quote=True)}">'
+    return {"text/html": tag, "image/png": b64, "text/plain": text}
+
+
+def show_figure(fig: Figure | Axes, alt: str) -> None:
+    """Display ``fig`` (or the figure of an ``Axes``) once with alt text (:func:`figure_bundle`) and close it.
+
+    Closing keeps the inline backend from showing the same figure a second time without alt text.
+    """
+    if isinstance(fig, Axes):
+        fig = fig.figure
+    bundle = figure_bundle(fig, alt)
+    plt.close(fig)
+    from IPython.display import display
+
+    display(bundle, raw=True)
 
 
 def plot_rewards_vs_error(
@@ -131,8 +181,8 @@ def plot_tracking(rollout: Rollout, ax: Axes | None = None, title: str | None = 
     time = np.asarray(rollout.time, dtype=np.float64)
     goal = np.unwrap(np.asarray(rollout.goal, dtype=np.float64))
     angle = np.unwrap(np.asarray(rollout.angle, dtype=np.float64))
-    ax.plot(time, goal, "--", color="C1", label=GOAL_LABEL)
-    ax.plot(time, angle, "-", color="C0", label=ANGLE_LABEL)
+    ax.plot(time, goal, "--", color=PALETTE["goal"], label=GOAL_LABEL)
+    ax.plot(time, angle, "-", color=PALETTE["block"], label=ANGLE_LABEL)
     if getattr(rollout, "dropped", False) and time.size:
         ax.plot(time[-1:], angle[-1:], "x", color="C3", markersize=9, label="dropped")
     ax.set_xlabel("time (s)")

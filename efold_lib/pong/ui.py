@@ -5,7 +5,9 @@ view, strip chart, Start/Stop/E-stop/Reset, all at the 25 Hz control rate as an 
 adds the game: after every control step the paddle moves to where the joystick puts it, the
 telemanipulated block's angle (``telemanipulated``) or the operator's reading (``direct``), and the
 game advances one step. The score is shown live; a dropped block ends the game as a failure;
-"New game" starts the same seeded game again.
+"New game" starts the same seeded game again (press Start to play it). The game's length does not
+depend on a notebook's budget: a notebook may let the stand-in play part of a game
+(``play(max_seconds=...)``) and then start a full one for the student with :meth:`PongApp.new_game`.
 
 In CI, :meth:`PongApp.start` with ``stand_in=True`` lets a :class:`~efold_lib.pong.player.StandInPlayer`
 watch the ball and move the slider from code.
@@ -20,6 +22,7 @@ from efold_lib.goals import DT
 from efold_lib.pong.game import Joystick, PongConfig, PongGame
 from efold_lib.pong.match import CONTROL_MODES
 from efold_lib.pong.player import StandInPlayer
+from efold_lib.teleop.appstate import AppStateError
 from efold_lib.teleop.sources import finite_number
 
 __all__ = ["PongApp"]
@@ -55,6 +58,7 @@ class PongApp:
         self.teleop = TeleopApp(policy, sources=sources, size=size, seed=seed, render=render)
         self.teleop.slider.min, self.teleop.slider.max = (-self.joystick.range_rad - 0.2, self.joystick.range_rad + 0.2)
         self.player: StandInPlayer | None = None
+        self._stand_in = False  # the stand-in player drives the slider in this run
         self._teleop_view = self.teleop.loop.view
         self.teleop.loop.view = self._view
         self._paddle_angle = self.joystick.center
@@ -65,13 +69,18 @@ class PongApp:
         self.new_game_button.on_click(lambda _: self.teleop._safe(self.new_game))
         self.game_image = W.Image(format="jpeg", width=int(size * 4 / 3), height=size)
         self.score = W.HTML()
+        t = self.teleop
+        t.actions.update(start=self.start, reset=self.new_game, close=self.close)  # the buttons act on the game
+        side = [t.chart_image, t.legend] + ([t.browser_camera] if t.browser_camera is not None else [])
         self.widget = W.VBox([
             W.HBox([self.control, self.new_game_button]),
-            W.HBox([self.game_image, self.teleop.image]),
+            W.HBox([self.game_image, t.image]),
             self.score,
-            self.teleop.widget.children[0], self.teleop.widget.children[1],
-            W.HBox([self.teleop.chart_image, self.teleop.legend]),
-            self.teleop.status,
+            W.VBox([t.slider, t.slider_help]),
+            W.HBox([t.dropdown, t.lead_slider, t.leash_slider]),
+            t.buttons,
+            W.HBox(side),
+            t.status,
         ])
         self._game_w, self._game_h = int(size * 4 / 3), int(size)
         self._show_game()
@@ -82,10 +91,12 @@ class PongApp:
         return self.teleop.loop
 
     def start(self, seconds: float | None = None, stand_in: bool = False) -> asyncio.Task:
-        """Start (or continue) the game; ``stand_in``: the stand-in player moves the slider from code."""
+        """Start (or continue) the game; ``stand_in``: the stand-in player moves the slider from code (otherwise
+        the slider or the chosen sensor is the player)."""
         if self.game.over:
-            raise RuntimeError("the game is over: press New game")
+            raise AppStateError("the game is over: press New game")
         driver = None
+        self._stand_in = bool(stand_in)
         if stand_in:
             if self.player is None:
                 self.player = StandInPlayer(self.joystick, seed=self.seed)
@@ -96,8 +107,9 @@ class PongApp:
         self.teleop.stop()
 
     def new_game(self) -> None:
-        """Stop, reset the hand and the sensors, start the same seeded game again."""
+        """Stop, reset the hand and the sensors, set up the same seeded game again (Start plays it)."""
         self.teleop.reset()
+        self._stand_in = False
         self.game.reset()
         if self.player is not None:
             self.player.reset()
@@ -121,6 +133,7 @@ class PongApp:
                 "render_error": m.get("render_error")}
 
     def close(self) -> None:
+        """Stop and close the game and its teleoperation app (also from the Close button). Idempotent."""
         self.teleop.close()
         self.widget.close()
 
@@ -133,7 +146,7 @@ class PongApp:
         if rec.dropped or rec.diverged or rec.tipped:
             self.game.drop()
         else:
-            if self.player is not None:
+            if self.player is not None and self._stand_in:
                 self.player.update(self.game, rec.t + DT)  # the time of the next step
             if self.control.value == "telemanipulated":
                 self._paddle_angle = rec.angle

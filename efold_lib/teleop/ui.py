@@ -2,14 +2,21 @@
 
 :class:`TeleopApp` shows
 
-* a ``FloatSlider``: the operator's block angle (rad), moved by the user, or by the stand-in from code;
+* a wide ``FloatSlider``: the operator's block angle (rad), moved by the user (drag it, or click its handle
+  and use the arrow keys: one 0.01 rad step per key press), or by the stand-in from code;
 * a source dropdown: the slider directly, a simulated IMU or a simulated ArUco camera on top of
-  the slider (the operator's block seen through the sensor model), a webcam when one is present;
-* Start / Stop / E-stop / Reset buttons;
+  the slider (the operator's block seen through the sensor model), the webcam of the browser that shows
+  the notebook (:mod:`efold_lib.webcam_widget`), a kernel-side webcam when one is present;
+* Start / Stop / E-stop / Reset / Close buttons, driven by the state machine of :mod:`.appstate`;
 * an ``ipywidgets.Image`` live view of the rendered hand (side view, the goal as the ghost block;
   240x240 JPEG by default, one frame per control step unless the loop runs late);
-* a strip chart (an image drawn with NumPy: block angle and goal over the last seconds, HOLD shaded);
-* a status line: source, reading valid/stale, HOLD, drops, e-stop, loop timing, frame rate.
+* a strip chart (:class:`~efold_lib.teleop.chart.StripChart`: operator, goal and block angle on one unwrapped
+  scale, HOLD shaded, colours of :data:`efold_lib.plots.PALETTE`);
+* a status line: state, source, block angle and goal, reading valid/stale, HOLD, e-stop, loop timing and the
+  view's frame rate (the last three only once the loop has stepped since Start or Reset).
+
+An app stays usable after the notebook's cells have run: it is closed by its Close button, by
+:meth:`TeleopApp.close`, or when the kernel shuts down (every open app is closed at interpreter exit).
 
 The loop runs as an **asyncio task** (:meth:`TeleopApp.start`), so the kernel keeps handling
 widget messages; never a blocking ``while`` loop in a cell. In CI, :meth:`TeleopApp.start` with
@@ -24,16 +31,18 @@ and says so in the status line.
 from __future__ import annotations
 
 import asyncio
-import io
+import atexit
 import math
 import os
+import re
 import time
+import weakref
 from collections import deque
 from typing import Any
 
-import numpy as np
-
 from efold_lib.goals import DT
+from efold_lib.teleop.appstate import AppState, AppStateError
+from efold_lib.teleop.chart import StripChart, encode_image, legend_html
 from efold_lib.teleop.loop import StepRecord, TeleopLoop
 from efold_lib.teleop.safety import SafetyLayer
 from efold_lib.teleop.sources import (
@@ -45,14 +54,40 @@ from efold_lib.teleop.sources import (
     make_imu_sensor,
 )
 
-__all__ = ["SOURCE_LABELS", "StripChart", "TeleopApp", "encode_image", "webcam_available"]
+__all__ = ["SOURCE_LABELS", "SLIDER_HELP", "AppStateError", "StripChart", "TeleopApp", "close_all_apps",
+           "encode_image", "status_text", "webcam_available"]
 
 SOURCE_LABELS: dict[str, str] = {"slider": "slider (direct)", "imu": "simulated IMU", "camera": "simulated camera",
-                                 "webcam": "webcam + printed marker"}
+                                 "browser-camera": "browser webcam + printed marker",
+                                 "webcam": "kernel webcam + printed marker"}
 
-_GOAL_RGB = np.array([255, 127, 14], np.uint8)  # orange
-_ANGLE_RGB = np.array([31, 119, 180], np.uint8)  # blue
-_OPERATOR_RGB = np.array([150, 150, 150], np.uint8)
+#: The operator slider: width of the widget and the step of one arrow-key press (rad).
+SLIDER_WIDTH_PX = 760
+SLIDER_STEP = 0.01
+SLIDER_HELP = ("Fine control: click the slider's handle, then each ← / → key press moves it by 0.01 rad "
+               "(hold the key to keep going); or click the number on its right and type an angle.")
+
+_LIVE_APPS: weakref.WeakSet[Any] = weakref.WeakSet()
+
+
+def close_all_apps() -> int:
+    """Close every app that is still open (run at interpreter exit, i.e. kernel shutdown); returns how many."""
+    n = 0
+    for app in list(_LIVE_APPS):
+        try:
+            app.close()
+            n += 1
+        except Exception:  # pragma: no cover - best effort at exit
+            pass
+    return n
+
+
+atexit.register(close_all_apps)
+
+
+def status_text(html: str) -> str:
+    """A status line's HTML as plain text."""
+    return re.sub(r"\s+", " ", re.sub("<[^>]+>", "", html.replace("&nbsp;", " "))).strip()
 
 
 def webcam_available() -> bool:
@@ -69,99 +104,15 @@ def webcam_available() -> bool:
         return False
 
 
-def encode_image(rgb: np.ndarray, fmt: str = "jpeg", quality: int = 80) -> bytes:
-    """RGB uint8 (H, W, 3) -> JPEG or PNG bytes (Pillow)."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    img = Image.fromarray(np.ascontiguousarray(rgb))
-    if fmt == "jpeg":
-        img.save(buf, format="JPEG", quality=quality)
-    else:
-        img.save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
-
-
-class StripChart:
-    """A scrolling chart of goal and block angle drawn into an RGB array (no matplotlib: ~1 ms per frame).
-
-    ``seconds`` of history, ``width`` x ``height`` pixels; the y range follows the data (at least 1 rad).
-    """
-
-    def __init__(self, seconds: float = 10.0, width: int = 360, height: int = 120) -> None:
-        self.n = max(2, int(round(seconds / DT)))
-        self.width, self.height = int(width), int(height)
-        self.goal: deque[float] = deque(maxlen=self.n)
-        self.angle: deque[float] = deque(maxlen=self.n)
-        self.operator: deque[float] = deque(maxlen=self.n)
-        self.hold: deque[bool] = deque(maxlen=self.n)
-        self.y_range = (-1.0, 1.0)
-
-    def append(self, goal: float, angle: float, hold: bool = False, operator: float | None = None) -> None:
-        self.goal.append(float(goal))
-        self.angle.append(float(angle))
-        self.hold.append(bool(hold))
-        self.operator.append(math.nan if operator is None else float(operator))
-
-    def clear(self) -> None:
-        for d in (self.goal, self.angle, self.operator, self.hold):
-            d.clear()
-
-    def _trace(self, img: np.ndarray, values: np.ndarray, lo: float, hi: float, rgb: np.ndarray) -> None:
-        h, w = self.height, self.width
-        m = values.size
-        if m < 2:
-            return
-        x = np.linspace(0, w - 1, self.n)[-m:].round().astype(int) if m <= self.n else np.arange(m)
-        y = (h - 1) - (values - lo) / (hi - lo) * (h - 1)
-        y = np.clip(np.nan_to_num(y, nan=-1e9), -1, h)
-        ok = np.isfinite(values)
-        rows = np.arange(h)[:, None]
-        for j in range(1, m):
-            if not (ok[j] and ok[j - 1]):
-                continue
-            x0, x1 = x[j - 1], x[j]
-            y0, y1 = sorted((y[j - 1], y[j]))
-            cols = slice(x0 + 1 if x1 > x0 else x0, x1 + 1)
-            band = (rows >= math.floor(y0) - 0.5) & (rows <= math.ceil(y1) + 0.5)
-            img[:, cols][band[:, 0]] = rgb
-
-    def image(self) -> np.ndarray:
-        """The chart as RGB uint8 (height, width, 3)."""
-        h, w = self.height, self.width
-        img = np.full((h, w, 3), 255, np.uint8)
-        g, a, o = (np.asarray(d, dtype=np.float64) for d in (self.goal, self.angle, self.operator))
-        if g.size:
-            both = np.concatenate([g, a, o[np.isfinite(o)]])
-            lo, hi = float(both.min()), float(both.max())
-            mid, span = 0.5 * (lo + hi), max(1.0, (hi - lo) * 1.15)
-            lo, hi = mid - span / 2, mid + span / 2
-        else:
-            lo, hi = -1.0, 1.0
-        self.y_range = (lo, hi)
-        m = g.size
-        if m:
-            x = np.linspace(0, w - 1, self.n)[-m:].round().astype(int)
-            hold = np.asarray(self.hold, dtype=bool)
-            for j in np.flatnonzero(hold):
-                img[:, x[j]: x[j] + max(1, w // self.n + 1)] = (235, 235, 235)
-        for level in np.arange(math.ceil(lo / (math.pi / 2)), math.floor(hi / (math.pi / 2)) + 1) * (math.pi / 2):
-            r = int(round((h - 1) - (level - lo) / (hi - lo) * (h - 1)))
-            if 0 <= r < h:
-                img[r, ::4] = (190, 190, 190) if level else (120, 120, 120)
-        self._trace(img, o, lo, hi, _OPERATOR_RGB)
-        self._trace(img, g, lo, hi, _GOAL_RGB)
-        self._trace(img, a, lo, hi, _ANGLE_RGB)
-        return img
-
-
 class TeleopApp:
     """The teleoperation app (see the module docstring).
 
     Args:
         policy: a policy object or name (default ``"efold-authors"``).
-        env: an environment (default a new dense one without time limit).
-        sources: the source kinds offered in the dropdown (default slider, imu, camera, plus webcam when present).
+        env: an environment (default a new dense one without time limit). Give the app its own: a notebook
+            that steps a shared environment in later cells would move the app's block under it.
+        sources: the source kinds offered in the dropdown (default slider, imu, camera, browser-camera, plus
+            webcam when a kernel-side camera is present).
         size: side of the live view in pixels (square, default 240).
         camera: ``"side"`` (goal shown as the ghost block) or ``"top"``.
         chart_seconds: history of the strip chart (s).
@@ -203,7 +154,10 @@ class TeleopApp:
         else:
             self.policy_name = str(getattr(policy, "name", None) or type(policy).__name__)
         if sources is None:
-            sources = ("slider", "imu", "camera") + (("webcam",) if webcam_available() else ())
+            sources = ("slider", "imu", "camera", "browser-camera") + (("webcam",) if webcam_available() else ())
+        unknown = [k for k in sources if k not in SOURCE_LABELS]
+        if not sources or unknown:
+            raise ValueError(f"unknown source kind(s) {unknown or sources!r}; use {', '.join(SOURCE_LABELS)}")
         self.kinds = tuple(sources)
         self.size = int(size)
         self.camera = camera
@@ -211,24 +165,31 @@ class TeleopApp:
         self.render_enabled = bool(render)
         self.render_error: str | None = None
         self.chart = StripChart(chart_seconds)
+        self.state = AppState()
 
-        self.slider = W.FloatSlider(value=0.0, min=-math.pi, max=math.pi, step=0.01, description="operator (rad)",
-                                    continuous_update=True, readout_format=".2f",
-                                    layout=W.Layout(width="420px"), style={"description_width": "100px"})
-        self.dropdown = W.Dropdown(options=[(SOURCE_LABELS.get(k, k), k) for k in self.kinds], value=self.kinds[0],
+        self.slider = W.FloatSlider(value=0.0, min=-math.pi, max=math.pi, step=SLIDER_STEP,
+                                    description="operator (rad)", continuous_update=True, readout_format=".2f",
+                                    layout=W.Layout(width=f"{SLIDER_WIDTH_PX}px"),
+                                    style={"description_width": "100px"})
+        self.slider_help = W.HTML(f"<small>{SLIDER_HELP}</small>")
+        self.dropdown = W.Dropdown(options=[(SOURCE_LABELS[k], k) for k in self.kinds], value=self.kinds[0],
                                    description="source", style={"description_width": "100px"})
         self.start_button = W.Button(description="Start", button_style="success", icon="play")
         self.stop_button = W.Button(description="Stop", icon="pause")
         self.estop_button = W.Button(description="E-stop", button_style="danger", icon="stop")
         self.reset_button = W.Button(description="Reset", button_style="warning", icon="refresh")
+        self.close_button = W.Button(description="Close", icon="times", tooltip="stop and close this app")
         self.image = W.Image(format="jpeg", width=self.size, height=self.size)
         self.chart_image = W.Image(format="png", width=self.chart.width, height=self.chart.height)
         self.legend = W.HTML()
         self.status = W.HTML()
-        self.start_button.on_click(lambda _: self._safe(self.start))
-        self.stop_button.on_click(lambda _: self._safe(self.stop))
-        self.estop_button.on_click(lambda _: self._safe(self.estop))
-        self.reset_button.on_click(lambda _: self._safe(self.reset))
+        self.actions: dict[str, Any] = {"start": self.start, "stop": self.stop, "estop": self.estop,
+                                        "reset": self.reset, "close": self.close}
+        """What each button calls (an app that embeds this one, such as Pong, puts its own start, reset and close
+        here)."""
+        for name, button in (("start", self.start_button), ("stop", self.stop_button), ("estop", self.estop_button),
+                             ("reset", self.reset_button), ("close", self.close_button)):
+            button.on_click(lambda _, name=name: self._safe(self.actions[name]))
         self.dropdown.observe(self._on_source, names="value")
         lead0 = safety.config.lead_s if safety is not None else 0.0
         self.lead_slider = W.FloatSlider(value=min(max(lead0, 0.0), 0.4), min=0.0, max=0.4, step=0.02,
@@ -240,10 +201,20 @@ class TeleopApp:
                                           description="leash (rad)", readout_format=".1f",
                                           style={"description_width": "100px"})
         self.leash_slider.observe(self._on_leash, names="value")
+        self.browser_camera: Any = None
+        if "browser-camera" in self.kinds:
+            from efold_lib.webcam_widget import BrowserCamera
+
+            self.browser_camera = BrowserCamera()
+            self.browser_camera.observe(lambda _: self._update_status(), names="status")
+        self.buttons = W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button,
+                               self.close_button])
+        side = [self.chart_image, self.legend] + ([self.browser_camera] if self.browser_camera is not None else [])
         self.widget = W.VBox([
-            W.HBox([self.slider, self.dropdown, self.lead_slider, self.leash_slider]),
-            W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button]),
-            W.HBox([self.image, W.VBox([self.chart_image, self.legend])]),
+            W.VBox([self.slider, self.slider_help]),
+            W.HBox([self.dropdown, self.lead_slider, self.leash_slider]),
+            self.buttons,
+            W.HBox([self.image, W.VBox(side)]),
             self.status,
         ])
 
@@ -255,6 +226,7 @@ class TeleopApp:
 
             log_obj = RunLog(log, meta={"app": "TeleopApp", "policy": self.policy_name, "seed": self.seed})
         self.loop = TeleopLoop(policy, source, env=env, safety=safety, log=log_obj, view=self._view, seed=self.seed)
+        self.loop.running = False
         self.task: asyncio.Task | None = None
         self.driver_task: asyncio.Task | None = None
         self.frames = 0
@@ -263,9 +235,13 @@ class TeleopApp:
         self._last_frame_t = -math.inf
         self._frame_times: deque[float] = deque(maxlen=50)
         self._last_reading: Any = None
+        self._steps_since_start = 0
+        if self.kinds[0] == "browser-camera":
+            self.browser_camera.start()
         self._show_frame()
         self._update_chart()
         self._update_status()
+        _LIVE_APPS.add(self)
 
     def _on_lead(self, change: dict[str, Any]) -> None:
         """The lead slider: the safety layer's command prediction (:attr:`SafetyConfig.lead_s`), 0 = off."""
@@ -286,7 +262,7 @@ class TeleopApp:
         try:
             action()
         except Exception as exc:
-            self.status.value = f"<b style='color:#b00'>{exc}</b>"
+            self._update_status(error=str(exc))
 
     # ------------------------------------------------------------------ sources
     def _make_source(self, kind: str) -> Any:
@@ -298,6 +274,10 @@ class TeleopApp:
             src = SensorSource(make_imu_sensor(seed=self.seed), self.slider, name="imu", calibrate_s=2.0)
         elif kind == "camera":
             src = SensorSource(make_camera_sensor(seed=self.seed), self.slider, name="camera")
+        elif kind == "browser-camera":
+            from efold_lib.webcam_widget import browser_camera_sensor
+
+            src = DeviceSource(browser_camera_sensor(self.browser_camera), name="browser-camera")
         elif kind == "webcam":
             src = DeviceSource(make_device_sensor("webcam"), name="webcam")
         else:
@@ -309,12 +289,18 @@ class TeleopApp:
         try:
             self.switch_source(change["new"])
         except Exception as exc:  # a webcam that vanished: say so, keep the old source
-            self.status.value = f"<b style='color:#b00'>cannot switch to {change['new']}: {exc}</b>"
+            self._update_status(error=f"cannot switch to {change['new']}: {exc}")
 
     def switch_source(self, kind: str) -> None:
-        """Take commands from source ``kind`` from the next step on (bumpless)."""
+        """Take commands from source ``kind`` from the next step on (bumpless). The browser camera is opened
+        while it is the source and closed otherwise."""
         src = self._make_source(kind)
         self.loop.switch_source(src)
+        if self.browser_camera is not None:
+            if kind == "browser-camera":
+                self.browser_camera.start()
+            else:
+                self.browser_camera.stop()
         if self.dropdown.value != kind:
             self.dropdown.value = kind
         self._update_status()
@@ -328,30 +314,55 @@ class TeleopApp:
 
     @property
     def running(self) -> bool:
+        """The loop is stepping (state ``running``)."""
+        return self.state.state == "running" and self._task_alive()
+
+    def _task_alive(self) -> bool:
         return self.task is not None and not self.task.done()
+
+    async def _run(self, seconds: float | None) -> None:
+        try:
+            await self.loop.run_async(seconds, realtime=True)
+        except Exception as exc:  # a policy or source that failed: end the session and say why
+            self.loop.running = False
+            if self.state.can("end"):
+                self.state.fire("end", f"error: {type(exc).__name__}: {exc}")
+            return
+        if self.state.state == "running":  # the loop ended by itself, not by Stop / E-stop / Reset
+            reason = self.loop.stopped_reason
+            if reason and reason != "stopped":
+                self.state.fire("end", reason)
+            else:
+                self.state.fire("finish")
 
     def start(self, seconds: float | None = None, driver: Any = None) -> asyncio.Task:
         """Start the loop as an asyncio task (``seconds=None``: until Stop); ``driver``: a stand-in operator that
-        moves the slider from code (a second task). Returns the loop's task."""
-        if not self.running:
-            if not self.loop.running and self.loop.stopped_reason and "drop" in self.loop.stopped_reason:
-                self._update_status()
-                raise RuntimeError("the block was dropped: press Reset first")
-            self.task = self._event_loop().create_task(self.loop.run_async(seconds, realtime=True))
+        moves the slider from code (a second task). Returns the loop's task.
+
+        Raises :class:`AppStateError` while the E-stop is latched or after the session ended (press Reset)."""
+        was = self.state.state
+        self.state.fire("start")
+        if was != "running" or not self._task_alive():
+            if self._task_alive():  # an e-stopped loop still ticking from before: end it first
+                self.task.cancel()
+            self._frame_times.clear()
+            self._steps_since_start = 0
+            self.task = self._event_loop().create_task(self._run(seconds))
             self.task.add_done_callback(lambda _: self._update_status())
         if driver is not None:
             self.drive(driver)
+        self._update_status()
         return self.task  # type: ignore[return-value]
 
     def drive(self, operator: Any) -> asyncio.Task:
         """Move the slider from code with ``operator`` (a :class:`StandInOperator`): its angle at the loop's control
-        time, twice per control period, while the loop runs."""
+        time, twice per control period, while the loop's task runs (also while e-stopped: the hand stays frozen)."""
         if self.driver_task is not None and not self.driver_task.done():
             self.driver_task.cancel()
 
         async def _drive() -> None:
             lo, hi = self.slider.min, self.slider.max
-            while self.running:
+            while self._task_alive():
                 t = self.loop.t
                 if t < operator.t:  # the loop was reset: the operator starts over too
                     operator.reset()
@@ -369,6 +380,9 @@ class TeleopApp:
             await asyncio.wait_for(asyncio.shield(self.task), timeout=seconds)
         except asyncio.TimeoutError:
             pass
+        except asyncio.CancelledError:
+            if not self.task.cancelled():
+                raise
         return self.metrics()
 
     async def run_for(self, seconds: float, driver: Any = None) -> dict[str, Any]:
@@ -378,46 +392,71 @@ class TeleopApp:
         self.stop()
         return self.metrics()
 
-    def stop(self) -> None:
-        """Stop the loop after the current step (the state is kept: Start continues)."""
-        self.loop.running = False
+    def _cancel_driver(self) -> None:
         if self.driver_task is not None:
             self.driver_task.cancel()
+            self.driver_task = None
+
+    def stop(self) -> None:
+        """Stop the loop after the current step (the state is kept: Start continues)."""
+        self.state.fire("stop")
+        self.loop.running = False
+        self._cancel_driver()
         self._update_status()
 
     def estop(self) -> None:
         """Emergency stop: the hand freezes; latched until :meth:`reset`."""
+        self.state.fire("estop")
         self.loop.estop()
         self._update_status()
 
     def reset(self) -> None:
-        """Stop, reset the environment, the safety layer (clears an e-stop), the sources and the chart."""
-        self.stop()
+        """End the loop's task, reset the environment, the safety layer (clears an e-stop), the sources and the
+        chart. The app is then idle: Start begins a new session at t = 0."""
+        self.state.fire("reset")
+        self._cancel_driver()
+        if self._task_alive():
+            self.task.cancel()
         self.loop.reset()
+        self.loop.running = False  # a task that has not seen its cancellation yet must not step again
         for src in self._sources.values():
             if src is not self.loop.source and hasattr(src, "reset"):
                 src.reset()
         self.chart.clear()
+        self._frame_times.clear()
+        self._steps_since_start = 0
+        self._last_reading = None
         self._show_frame()
         self._update_chart()
         self._update_status()
 
     def metrics(self) -> dict[str, Any]:
-        """The loop's metrics plus the live view's frame rate and frame count."""
+        """The loop's metrics plus the live view's frame rate and frame count and the app's state."""
         m = self.loop.metrics()
         m["frames"] = self.frames
         m["skipped_frames"] = self.skipped_frames
         m["fps"] = self._fps()
         m["render_error"] = self.render_error
+        m["state"] = self.state.state
         return m
 
     def close(self) -> None:
-        self.stop()
+        """Stop, close the environment (if the app made it), the sources and the widgets. Idempotent."""
+        if self.state.state == "closed":
+            return
+        self.state.fire("close")
+        self.loop.running = False
+        self._cancel_driver()
+        if self._task_alive():
+            self.task.cancel()
         self.loop.close()
         for src in self._sources.values():
             if hasattr(src, "close"):
                 src.close()
+        if self.browser_camera is not None:
+            self.browser_camera.close()
         self.widget.close()
+        _LIVE_APPS.discard(self)
 
     # ------------------------------------------------------------------ view
     def _fps(self) -> float:
@@ -426,7 +465,7 @@ class TeleopApp:
             return math.nan
         return (len(ts) - 1) / (ts[-1] - ts[0])
 
-    def _show_frame(self) -> None:
+    def _show_frame(self, timed: bool = False) -> None:
         if not self.render_enabled or self.render_error is not None:
             return
         t0 = time.perf_counter()
@@ -443,18 +482,15 @@ class TeleopApp:
         self.loop.render_ms.append(1000.0 * dt)
         self.frames += 1
         self._last_frame_t = time.perf_counter()
-        self._frame_times.append(self._last_frame_t)
+        if timed:  # frames of the running loop only: the frame rate never counts the time stopped
+            self._frame_times.append(self._last_frame_t)
 
     def _update_chart(self) -> None:
         self.chart_image.value = encode_image(self.chart.image(), "png")
-        lo, hi = self.chart.y_range
-        self.legend.value = (
-            f"<span style='color:#1f77b4'><b>block angle</b></span> &nbsp; "
-            f"<span style='color:#ff7f0e'><b>goal</b></span> &nbsp; <span style='color:#969696'>operator</span>"
-            f" &nbsp; <span style='background:#ebebeb'>HOLD</span><br>"
-            f"last {self.chart.n * DT:.0f} s, {lo:+.2f} .. {hi:+.2f} rad (grid every pi/2)")
+        self.legend.value = legend_html(self.chart.n * DT, self.chart.y_range)
 
     def _view(self, rec: StepRecord, loop: TeleopLoop) -> None:
+        self._steps_since_start += 1
         if not rec.estop:
             self.chart.append(rec.goal, rec.angle, rec.hold, rec.true_angle)
         self._last_reading = (rec.fresh, rec.stale)
@@ -464,38 +500,49 @@ class TeleopApp:
         est = self._render_est_s
         fits = due is None or loop.clock.now() + est <= due + self.view_slack_s
         if fits or time.perf_counter() - self._last_frame_t > 0.25:
-            self._show_frame()
+            self._show_frame(timed=True)
         else:
             self.skipped_frames += 1
-        if rec.step % 5 == 0 or rec.events or rec.estop:
+        if rec.step % 5 == 0 or rec.events or rec.estop or self._steps_since_start <= 2:
             self._update_chart()
             self._update_status()
 
-    def _update_status(self) -> None:
+    def _update_status(self, error: str | None = None) -> None:
         loop = self.loop
-        m = loop.timing() if loop.records else {}
         s = loop.safety
-        fresh, stale = self._last_reading if self._last_reading else (None, None)
-        state = "running" if self.running else "stopped"
-        parts = [f"<b>{state}</b>", f"source <b>{getattr(loop.source, 'name', '?')}</b>"]
-        if fresh is not None:
+        state = self.state.state
+        stepped = loop.k > 0  # the loop has stepped since Reset: the reading and HOLD mean something
+        label = {"idle": "idle (press Start)", "running": "running", "stopped": "stopped (Start continues)",
+                 "estopped": "E-STOP latched (press Reset)", "ended": "ended (press Reset)",
+                 "closed": "closed"}[state]
+        colour = {"estopped": "#b00", "ended": "#b00", "running": "#080"}.get(state, "#444")
+        parts = [f"<b style='color:{colour}'>{label}</b>", f"source <b>{getattr(loop.source, 'name', '?')}</b>",
+                 f"block {loop.block_angle:+.3f} rad", f"goal {s.goal:+.3f} rad" if stepped else "goal -"]
+        if stepped and self._last_reading:
+            fresh, stale = self._last_reading
             parts.append("reading " + ("<span style='color:#080'>valid</span>" if fresh else
                                        ("<span style='color:#b00'>stale</span>" if stale else "held")))
-        if loop.safety.hold:
-            parts.append("<b style='color:#b60'>HOLD</b>")
-        if loop.safety.estopped:
-            parts.append("<b style='color:#b00'>E-STOP (press Reset)</b>")
-        if loop.stopped_reason and ("drop" in loop.stopped_reason or "diverged" in loop.stopped_reason):
-            parts.append(f"<b style='color:#b00'>{loop.stopped_reason}</b>")
-        if m:
+            if s.hold:
+                parts.append("<b style='color:#b60'>HOLD</b>")
+        cam = self.browser_camera
+        if cam is not None and getattr(loop.source, "name", "") == "browser-camera" and not cam.streaming:
+            why = cam.status if cam.status != "off" else "waiting for the browser (is the notebook open in one?)"
+            parts.append(f"<b style='color:#b00'>browser camera: {why}</b>")
+        if state == "ended" and self.state.reason:
+            parts.append(f"<b style='color:#b00'>{self.state.reason}</b>")
+        if loop.records:
+            m = loop.timing()
             parts.append(f"t {m['seconds']:.1f} s | compute p50 {m['p50']:.1f} / p99 {m['p99']:.1f} ms,"
                          f" overruns {m['overruns']}, late {loop.late_steps} | holds {s.hold_events},"
                          f" rejected {s.rejected}")
-        fps = self._fps()
         if self.render_error:
             parts.append(f"no live view ({self.render_error})")
-        elif math.isfinite(fps):
-            parts.append(f"view {fps:.0f} fps")
+        elif state == "running" and self._steps_since_start > 0:
+            fps = self._fps()
+            if math.isfinite(fps):
+                parts.append(f"view {fps:.0f} fps")
+        if error:
+            parts.append(f"<b style='color:#b00'>{error}</b>")
         self.status.value = " | ".join(parts)
 
     def _ipython_display_(self) -> None:  # pragma: no cover - Jupyter only
