@@ -61,8 +61,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from efold_lib import goals as goals_mod
 from efold_lib.env import EfoldBlockEnv, make_env
-from efold_lib.evaluate import sequential_validation, standard_episodes
 from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
+from efold_lib.validator import AsyncValidator, validation_numbers
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -71,6 +71,8 @@ TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 GOAL_STATS: tuple[str, ...] = ("her", "desired")
 REPLAY = "replay_buffer.npz"
 TOP = "top"
+PENDING = "pending"
+"""Policies exported for the asynchronous validator, removed when their row is written."""
 STOP = "STOP"
 """A file of this name in a run folder ends the stage cleanly after the current epoch (checkpoint and replay buffer
 written, as when ``max_minutes`` runs out): ``touch runs/<run>/STOP``."""
@@ -88,6 +90,8 @@ PROGRESS_FIELDS = [
     "actor_loss",
     "critic_loss",
     "env_steps_per_s",
+    "learner",
+    "validator_note",
 ]
 
 
@@ -195,6 +199,21 @@ class TrainConfig:
     cycle's ``episodes_per_cycle`` episodes are shared out among them, like the paper's MPI workers."""
     threads: int = 1
     """torch threads of this run (two runs fill a 2-core machine)."""
+    precision: str = "fp32"
+    """Arithmetic of the DDPG learner: ``"fp32"``, or ``"bf16"`` autocast for the matrix products on CPUs with bf16
+    matrix units (weights, Adam state, targets and losses stay fp32; :mod:`efold_lib.learner`). Without such units a
+    run falls back to fp32 with one printed line."""
+    compile: bool = True
+    """Compile the DDPG gradient step with ``torch.compile`` (:class:`efold_lib.learner.CompiledEfoldDDPG`; a compile
+    failure falls back to eager with one printed line). ``False`` with ``precision="fp32"`` is the eager learner of
+    :class:`EfoldDDPG`, the path every run before this field used."""
+    async_validation: bool = False
+    """Validate each epoch's exported actor in a second process (:class:`efold_lib.validator.AsyncValidator`) while
+    training goes on, instead of stopping for it. Helps one run's wall clock on a machine with a free core; with two
+    runs already filling both cores it only moves the same core-seconds around."""
+    recipe: str = ""
+    """The recipe file this run was made from (:mod:`efold_lib.recipes`; ``""``: settings given by hand). It names
+    the run folder, the curve and the policy (:func:`run_name`)."""
 
     @property
     def steps_per_epoch(self) -> int:
@@ -213,6 +232,7 @@ class TrainConfig:
         kw.setdefault("target_clip", "recipe" if kw.get("reward") == "sparse" else "reward_range")
         kw.setdefault("goal_stats", "desired")
         kw.setdefault("drop_fails", False)
+        kw.setdefault("compile", False)  # runs before the compiled learner used the eager one
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
@@ -245,6 +265,14 @@ class TrainConfig:
         if not (isinstance(self.action_l2, (int, float)) and not isinstance(self.action_l2, bool)
                 and math.isfinite(self.action_l2) and self.action_l2 >= 0):
             raise ValueError(f"action_l2 must be a finite number >= 0, got {self.action_l2!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
+        for name in ("compile", "async_validation"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.recipe, str) or not re.fullmatch(r"[a-z0-9][a-z0-9._-]*|", self.recipe):
+            raise ValueError(f"recipe must be a lower-case name of letters, digits, '.', '_' or '-', got "
+                             f"{self.recipe!r}")
         if self.episodes_per_cycle % self.n_envs:
             raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
                              f"({self.n_envs})")
@@ -519,8 +547,15 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         q_clip = q_clip_for(cfg, base)
         base.close()
         n_act = venv.action_space.shape[0]
+        extra: dict[str, Any] = {}
+        if cfg.compile or cfg.precision != "fp32":
+            from efold_lib.learner import CompiledEfoldDDPG, resolve_precision
+
+            cls = CompiledEfoldDDPG
+            extra = dict(precision=resolve_precision(cfg.precision), compile=cfg.compile)
         return cls(
             **common,
+            **extra,
             tau=1.0 - cfg.polyak,
             action_noise=NormalActionNoise(np.zeros(n_act), cfg.action_noise * np.ones(n_act)),
             random_eps=cfg.random_eps,
@@ -884,6 +919,24 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
 
     val_env = make_env(reward=cfg.reward, max_steps=300)
     std_env = make_env(reward="sparse", max_steps=100)
+    validator = (AsyncValidator(cfg.reward, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed)
+                 if cfg.async_validation else None)
+
+    def finish(row: dict[str, Any], policy: Any, at: dict[str, Any]) -> None:
+        """One validated epoch: its row in the curve, the latest / best / top-k policies."""
+        rows.append(row)
+        _write_progress(run_dir / PROGRESS, rows)
+        meta = _sidecar_meta(cfg, {**at, "stages": state["stages"]}, row)
+        _save_policy_dir(policy, run_dir / "policy", meta)
+        if row.get("success_01", "") == "":  # the validator gave up on this epoch: nothing to rank it by
+            return
+        if row["success_01"] > state["best_success_01"]:
+            state["best_success_01"] = row["success_01"]
+            _save_policy_dir(policy, run_dir / "best", meta)
+        if cfg.keep_top > 0:
+            _keep_top(run_dir / TOP, policy, meta, [r for r in rows if r.get("success_01", "") != ""], cfg.keep_top)
+        if bar is not None:
+            bar.set_postfix(succ=f"{row['success_01']:.2f}", std=f"{row['standard_success']:.2f}", drops=row["drops"])
     start_wall = time.time() - float(state["wall_clock_s"])
     stage_start = time.time()
     bar = None
@@ -901,27 +954,24 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
             epoch_rate = cfg.steps_per_epoch / max(time.time() - t0, 1e-9)
             if state["epoch"] % cfg.eval_every == 0 or state["epoch"] == cfg.epochs:
                 policy = export_policy(model, venv, cfg)
-                val = sequential_validation(policy, n_trials=cfg.val_trials, seed=cfg.val_seed, env=val_env)
-                std = standard_episodes(policy, n_episodes=cfg.val_standard_episodes, seed=cfg.val_seed, env=std_env)
                 state["wall_clock_s"] = time.time() - start_wall
                 row = {
                     "epoch": state["epoch"], "env_steps": state["env_steps"], "gradient_steps": state["gradient_steps"],
-                    "wall_clock_s": round(state["wall_clock_s"], 1), "success_01": val.success_01,
-                    "success_005": val.success_005, "drops": val.drops, "standard_success": std.success,
-                    "standard_drops": std.drops, "env_steps_per_s": round(epoch_rate, 1),
+                    "wall_clock_s": round(state["wall_clock_s"], 1), "env_steps_per_s": round(epoch_rate, 1),
+                    "learner": learner_label(model),
                     **{k: round(v, 5) for k, v in getattr(model, "last_losses", {}).items()},
                 }
-                rows.append(row)
-                _write_progress(run_dir / PROGRESS, rows)
-                meta = _sidecar_meta(cfg, state, row)
-                _save_policy_dir(policy, run_dir / "policy", meta)
-                if val.success_01 > state["best_success_01"]:
-                    state["best_success_01"] = val.success_01
-                    _save_policy_dir(policy, run_dir / "best", meta)
-                if cfg.keep_top > 0:
-                    _keep_top(run_dir / TOP, policy, meta, rows, cfg.keep_top)
-                if bar is not None:
-                    bar.set_postfix(succ=f"{val.success_01:.2f}", std=f"{std.success:.2f}", drops=val.drops)
+                if validator is not None:
+                    snap = run_dir / PENDING / f"epoch_{state['epoch']:04d}"
+                    _save_policy_dir(policy, snap, {"epoch": state["epoch"], "pending_validation": True})
+                    validator.submit(state["epoch"], snap, row, payload=(policy, dict(state)))
+                else:
+                    row.update(validation_numbers(policy, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed,
+                                                  val_env, std_env))
+                    finish(row, policy, dict(state))
+            if validator is not None:
+                for row, (policy, at) in validator.ready():
+                    finish(row, policy, at)
             state["wall_clock_s"] = time.time() - start_wall
             save_checkpoint(run_dir, model, venv, cfg, state)
             if bar is not None:
@@ -933,9 +983,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
                 (run_dir / STOP).unlink()
                 print(f"stopping after epoch {state['epoch']}: {run_dir / STOP} asked for it")
                 break
+        if validator is not None and validator.pending:  # the stage's last epochs: their rows, then the checkpoint
+            for row, (policy, at) in validator.ready(wait=True):
+                finish(row, policy, at)
+            save_checkpoint(run_dir, model, venv, cfg, state)
         if cfg.keep_buffer and state["epoch"] < cfg.epochs:  # a later stage goes on from this buffer
             save_replay_buffer(run_dir, model, state["env_steps"])
     finally:
+        if validator is not None:
+            validator.close()
+            shutil.rmtree(run_dir / PENDING, ignore_errors=True)
         if bar is not None:
             bar.close()
         val_env.close()
@@ -1010,10 +1067,20 @@ def sweep(
     raise ValueError(f"unknown engine {engine!r}; use 'local' or 'ray'")
 
 
+def learner_label(model: Any) -> str:
+    """How the model's gradient steps run: ``compiled-fp32``, ``compiled-bf16``, ``eager-bf16`` or ``eager-fp32``
+    (the last also for SAC / TQC and for a compile that failed and fell back)."""
+    if hasattr(model, "compile_step"):
+        compiled = model.compile_step and model.compile_fallback is None
+        return f"{'compiled' if compiled else 'eager'}-{model.precision}"
+    return "eager-fp32"
+
+
 def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     return {
         "trained_by": "efold_lib.train",
         "config": cfg.to_json(),
+        "learner": row.get("learner", ""),
         "seed": cfg.seed,
         "reward": cfg.reward,
         "algo": cfg.algo,
@@ -1023,7 +1090,8 @@ def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) 
         "wall_clock_hours": round(state["wall_clock_s"] / 3600.0, 3),
         "training_stages": state.get("stages", 1),
         "replay_buffer_note": _buffer_note(state),
-        "validation": {k: row[k] for k in ("success_01", "success_005", "drops", "standard_success", "standard_drops")},
+        "validation": {k: row.get(k, "") for k in ("success_01", "success_005", "drops", "standard_success",
+                                                    "standard_drops")},
         "versions": versions(),
     }
 
