@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any, TextIO
 
 
 class CliError(Exception):
@@ -76,6 +78,56 @@ def nonneg_float(text: str) -> float:
 
 _positive_int = int_at_least(1)
 _nonneg_int = int_at_least(0)
+
+
+def int_arg(text: str | None, name: str, minimum: int) -> int | None:
+    """An option's text as an integer >= ``minimum`` (``None`` stays ``None``); :class:`CliError` naming it otherwise."""
+    if text is None:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise CliError(f"{name} must be an integer >= {minimum}, got {text!r}") from None
+    if value < minimum:
+        raise CliError(f"{name} must be an integer >= {minimum}, got {text!r}")
+    return value
+
+
+def float_arg(text: str | None, name: str) -> float | None:
+    """An option's text as a finite number (``None`` stays ``None``); :class:`CliError` naming it otherwise."""
+    if text is None:
+        return None
+    try:
+        return finite_float(text)
+    except argparse.ArgumentTypeError:
+        raise CliError(f"{name} must be a finite number, got {text!r}") from None
+
+
+def load_policy_arg(spec: str) -> Any:
+    """The policy named by an option (:func:`efold_lib.policies.load_policy`); :class:`CliError` if it won't load."""
+    from efold_lib.policies import load_policy
+
+    try:
+        return load_policy(spec)
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc).splitlines()[0] if str(exc) else f"cannot load policy {spec!r}") from None
+
+
+def emit_json(data: Any, out: str | os.PathLike[str]) -> None:
+    """Write ``data`` as JSON to ``out`` (``"-"``: stdout) for a ``--json`` option; :class:`CliError` if it can't."""
+    from efold_lib.common import write_json
+
+    try:
+        write_json(data, out)
+    except OSError as exc:
+        raise CliError(f"cannot write {os.fspath(out)}: {exc.strerror or exc}") from None
+
+
+def summary_stream(json_out: str | os.PathLike[str] | None) -> TextIO:
+    """Where a command prints its human summary: stderr when ``--json -`` puts the JSON itself on stdout."""
+    from efold_lib.common import STDOUT
+
+    return sys.stderr if json_out is not None and os.fspath(json_out) == STDOUT else sys.stdout
 
 
 # ---------------------------------------------------------------------------- train
@@ -250,8 +302,10 @@ def _cmd_average(args: argparse.Namespace) -> int:
 
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_train, _add_average]
 
-COMMAND_MODULES = ("efold_lib.evaluate", "efold_lib.sensors", "efold_lib.teleop", "efold_lib.pong", "efold_lib.bench")
-"""Modules that add their own subcommands through ``add_cli_commands(subparsers)`` (skipped when absent)."""
+COMMAND_MODULES = ("efold_lib.evaluation.cli", "efold_lib.sensors.cli", "efold_lib.teleop.cli", "efold_lib.pong.cli",
+                   "efold_lib.bench_cli")
+"""The CLI modules that add their own subcommands through ``add_cli_commands(subparsers)`` (skipped when absent).
+Only CLI modules import this one; the library under them raises ``ValueError`` or its own error types."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -81,13 +81,16 @@ import contextlib
 import io
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import gymnasium
 import mujoco
 import numpy as np
 from gymnasium.utils import EzPickle
+
+from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
+from efold_lib.common import SUCCESS_THRESHOLDS
 
 with contextlib.redirect_stderr(io.StringIO()):  # gymnasium_robotics prints an unrelated Adroit notice on import
     from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
@@ -97,12 +100,10 @@ logger = logging.getLogger(__name__)
 ENV_ID = "EfoldBlockRotateZ-v0"
 """Gymnasium id of :class:`EfoldBlockEnv` (``gymnasium.make(ENV_ID)`` after ``import efold_lib.env``)."""
 
-DT = 0.04
-"""Control period in seconds (20 substeps of 2 ms): 25 Hz."""
 
 N_ACTIONS = 20
-SPARSE_THRESHOLD = 0.1
-DENSE_THRESHOLD = 0.05
+SPARSE_THRESHOLD, DENSE_THRESHOLD = SUCCESS_THRESHOLDS
+"""Rotation errors (rad) of success: the sparse reward's default (upstream's 0.1) and the dense reward's (0.05)."""
 DEFAULT_DROP_HEIGHT = 0.075
 """World z (m) of the block's centre below which it counts as dropped (it rests near 0.17 m on the palm, 0.025 m on the floor)."""
 
@@ -328,8 +329,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             d1 = _distance_scalar(ag[3:7].astype(np.float64), dg[3:7].astype(np.float64))
             return self._reward_of_distance(d1, float(ag[2]))
         d = rotation_distance(ag[..., 3:7], dg[..., 3:7])
-        if self.drop_fails:
-            d = np.where(ag[..., 2] < self.drop_height, np.pi, d)
+        if self.drop_fails:  # heights compared in float64, as the one-goal path does (a float32 buffer rounds)
+            d = np.where(np.asarray(ag[..., 2], dtype=np.float64) < self.drop_height, np.pi, d)
         if self.reward == "sparse":
             r = -(d >= self.sparse_threshold).astype(np.float64)
         else:
@@ -344,13 +345,35 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             return -1.0 if d >= self.sparse_threshold else 0.0
         return -self.dense_scale * d + (self.dense_bonus if d < DENSE_THRESHOLD else 0.0)
 
-    def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> bool:
-        if not isinstance(info, dict):
+    def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> Any:
+        """Whether an episode ends: MuJoCo diverged, or the block dropped (with ``terminate_on_drop``).
+
+        One ``info`` dict gives one ``bool``; an array (or list) of infos, as HER passes them with ``(N, 7)`` goals,
+        gives a bool array of the infos' shape, one value per sample. Without infos nothing ends (``False``, or
+        ``False`` per sample for batched goals).
+        """
+        if isinstance(info, Mapping):
+            return self._terminated(info)
+        if isinstance(info, (list, tuple, np.ndarray)):
+            infos = np.asarray(info, dtype=object)
+            return np.array([self._terminated(i) for i in infos.ravel()], dtype=bool).reshape(infos.shape)
+        return self._per_sample(achieved_goal, desired_goal, False)
+
+    def _terminated(self, info: Any) -> bool:
+        if not isinstance(info, Mapping):
             return False
         return bool(info.get("diverged", False) or (info.get("dropped", False) and self.terminate_on_drop))
 
-    def compute_truncated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> bool:
-        return self.max_steps is not None and self._t >= self.max_steps
+    def compute_truncated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> Any:
+        """Whether the time limit is reached (``max_steps``, counted since the reset): a ``bool`` for one goal, the
+        same value per sample for batched ``(N, 7)`` goals (the limit does not depend on the goal)."""
+        return self._per_sample(achieved_goal, desired_goal, self.max_steps is not None and self._t >= self.max_steps)
+
+    @staticmethod
+    def _per_sample(achieved_goal: Any, desired_goal: Any, value: bool) -> Any:
+        """``value`` for one goal, or a bool array of the batch's shape for batched goals."""
+        shape = np.broadcast_shapes(np.shape(achieved_goal), np.shape(desired_goal))[:-1]
+        return np.full(shape, value, dtype=bool) if shape else bool(value)
 
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         d = rotation_distance(np.asarray(achieved_goal)[..., 3:7], np.asarray(desired_goal)[..., 3:7])

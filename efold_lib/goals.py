@@ -37,6 +37,8 @@ from typing import Literal, Protocol, Union, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from efold_lib.common import CONTROL_HZ, DT
+
 __all__ = [
     "CONTROL_HZ",
     "DT",
@@ -63,10 +65,6 @@ __all__ = [
     "load_csv",
 ]
 
-#: Control frequency of the telemanipulation loop, in Hz.
-CONTROL_HZ: float = 25.0
-#: Duration of one control step, in seconds (1 / CONTROL_HZ).
-DT: float = 1.0 / CONTROL_HZ
 #: Header line written by :func:`save_csv`.
 CSV_HEADER: str = "step,goal_rad"
 #: Segment kinds that :class:`HumanLike` strings together.

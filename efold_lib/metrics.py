@@ -54,6 +54,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from efold_lib.common import DT
+
 __all__ = [
     "DT",
     "bootstrap_mean_ci",
@@ -83,8 +85,6 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-DT: float = 0.04
-"""Control period (s): one step."""
 SATURATION_LEVEL: float = 0.99
 """An actuator command counts as saturated when ``|a| >= SATURATION_LEVEL`` (actions are normalised to [-1, 1])."""
 SETTLING_BAND: float = 0.05

@@ -141,20 +141,55 @@ def fake_results() -> dict:
             "protocols": {"sinusoid": {"conditions": cond}, "step": step, "validation": succ, "standard": succ}}
 
 
-def test_tables_put_the_paper_columns_in_without_inventing_numbers(tmp_path: Path) -> None:
+def test_tables_put_the_paper_rows_in_as_printed(tmp_path: Path) -> None:
+    from efold_lib.paths import PAPER_TABLES_JSON
+
+    if not PAPER_TABLES_JSON.is_file():
+        pytest.skip(f"the paper's numbers ({PAPER_TABLES_JSON}) are not in this checkout")
+    printed = json.loads(PAPER_TABLES_JSON.read_text())
     ev.write_json(fake_results(), tmp_path / "mine.json")
     md = ev.write_tables(tmp_path)
     text = md.read_text()
-    assert "see paper" in text and "paper (dense)" in text and "paper (sparse)" in text
+    assert "see paper" not in text and "issue" not in text
+    assert "paper (dense)" in text and "paper (sparse)" in text
     assert "0.0200 ± 0.0010" in text and "| mine |" in text
     assert text.count("| mine |") == 6 and text.count("| 0.5 | 0.1 | mine |") == 1  # 4 conditions, step, success
+    assert "| 0.5 | 0.1 | paper (dense) | | 0.01 | -1.93 | -0.077 | 6.75 | 666.92 | |" in text
+    assert "| paper (sparse) | | 163 | 109 | -1.43 | -1.51 | | |" in text
     rows = json.loads((tmp_path / "tables.json").read_text())
-    assert rows["policies"] == ["mine"]
+    assert rows["policies"] == ["mine"] and rows["paper_source"] == str(PAPER_TABLES_JSON)
     paper = [r for r in rows["table2"] if r["paper"]]
-    # only the dense MSE and latency the issue quotes from the paper are typed in; the rest stays "see paper"
-    assert [r["mse"] for r in paper if r["source"].startswith("paper (dense")] == [0.01, 0.01, 0.32, 0.03]
-    assert all(r["mse"] is None for r in paper if r["source"].startswith("paper (sparse"))
-    assert "as quoted in issue 4" in text
+    # every paper cell is the number printed in the paper, none typed here and none left out
+    for src in ("Dense", "Sparse"):
+        want = [r for r in printed["table_II_sinusoid_200_tests"] if r["policy"] == src]
+        got = [r for r in paper if r["source"] == f"paper ({src.lower()})"]
+        assert [(r["alpha"], r["omega"]) for r in got] == [tuple(c) for c in ev.SINUSOID_CONDITIONS]
+        got_by_cell = {(r["alpha"], r["omega"]): r for r in got}
+        for w in want:
+            g = got_by_cell[(w["alpha"], w["omega"])]
+            assert (g["mse"], g["latency_steps"], g["saturation_pct"], g["energy_per_100_steps"]) == (
+                w["mse"], w["latency_steps"], w["sat_pct"], w["energy"])
+    step = {r["source"]: r for r in rows["table3"] if r["paper"]}
+    for w in printed["table_III_step_200_tests"]:
+        g = step[f"paper ({w['policy'].lower()})"]
+        assert (g["tp_steps"], g["tst_steps"], g["overshoot_pct"], g["ess_pct"]) == (
+            w["tp_steps"], w["tst_steps"], w["os_pct"], w["ess_pct"])
+
+
+def test_tables_without_the_paper_file_omit_its_rows_and_say_why(tmp_path: Path) -> None:
+    ev.write_json(fake_results(), tmp_path / "mine.json")
+    md = ev.write_tables(tmp_path, paper=tmp_path / "no-such-paper.json")
+    text = md.read_text()
+    assert "paper (" not in text and "see paper" not in text
+    assert "No paper rows" in text and "no-such-paper.json" in text and "not in this checkout" in text
+    assert text.count("| mine |") == 6  # our rows are all there
+    rows = json.loads((tmp_path / "tables.json").read_text())
+    assert not any(r["paper"] for r in rows["table2"] + rows["table3"]) and rows["paper_source"] is None
+    assert "not in this checkout" in rows["paper_note"]
+    bad = tmp_path / "bad-paper.json"
+    bad.write_text('{"table_II_sinusoid_200_tests": [{"policy": "Dense"}]}')
+    with pytest.raises(ValueError, match="bad-paper.json"):  # there but wrong: an error, never a silent gap
+        ev.write_tables(tmp_path, paper=bad)
 
 
 # --------------------------------------------------------------------------- CLI

@@ -15,13 +15,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from efold_lib.pong.cli import add_cli_commands
 from efold_lib.pong.game import GameEvent, Joystick, PongConfig, PongGame, predict_intercept
 from efold_lib.pong.match import CONTROL_MODES, PAPER_PONG, play_game, play_games, pong_markdown, pong_table
 from efold_lib.pong.player import StandInPlayer
 
 __all__ = ["CONTROL_MODES", "PAPER_PONG", "GameEvent", "Joystick", "PongApp", "PongConfig", "PongGame",
-           "StandInPlayer", "add_cli_commands", "play_game", "play_games", "pong_markdown", "pong_table", "predict_intercept"]
+           "StandInPlayer", "play_game", "play_games", "pong_markdown", "pong_table", "predict_intercept"]
 
 
 def __getattr__(name: str) -> Any:

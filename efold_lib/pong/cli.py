@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from efold_lib.common import TABLE_IV_POLICIES
+
 
 def _positive_float(text: str) -> float:
     from efold_lib.cli import positive_float
@@ -58,13 +60,15 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--games", type=int_at_least(1), default=5)
     p.add_argument("--seed", type=int_at_least(0), default=0, help="game i uses seed + i (same seeds in both modes)")
     _game_args(p)
-    p.add_argument("--json", type=Path, default=None, help="write {games: [...], totals: {...}} to this JSON file")
+    p.add_argument("--json", default=None, metavar="OUT",
+                   help="write {games: [...], totals: {...}} to this JSON file ('-': stdout)")
     p.set_defaults(func=_cmd_pong)
 
     q = sub.add_parser("pong-table", help="Table IV (Pong part): direct vs telemanipulated, sensors x policies")
     q.add_argument("--games", type=int_at_least(1), default=5)
     q.add_argument("--sensors", nargs="+", choices=("imu", "camera", "none"), default=["imu", "camera"])
-    q.add_argument("--policies", nargs="+", default=["dense", "sparse", "best", "efold-authors"])
+    q.add_argument("--policies", nargs="+", default=list(TABLE_IV_POLICIES),
+                   help=f"policies (default: {' '.join(TABLE_IV_POLICIES)}; missing ones are skipped)")
     q.add_argument("--seed", type=int_at_least(0), default=0)
     _game_args(q)
     q.add_argument("--out", type=Path, default=None, help="JSON file (default data/results/table4_pong.json)")
@@ -105,7 +109,7 @@ def _load(policy: str) -> None:
 
 def _cmd_pong(args: argparse.Namespace) -> int:
     from efold_lib.pong.match import play_games
-    from efold_lib.teleop.measure import write_json
+    from efold_lib.cli import emit_json, summary_stream
 
     cfg, js = _config(args)
     if args.control == "telemanipulated":
@@ -116,8 +120,8 @@ def _cmd_pong(args: argparse.Namespace) -> int:
            "policy": args.policy if args.control == "telemanipulated" else None, "seed": args.seed,
            "game": cfg.to_dict(), "feedback_gain": _feedback(args), **res}
     if args.json is not None:
-        write_json(args.json, res)
-    print(json.dumps(res["totals"]))
+        emit_json(res, args.json)
+    print(json.dumps(res["totals"]), file=summary_stream(args.json))
     return 0
 
 

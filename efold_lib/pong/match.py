@@ -320,9 +320,9 @@ def pong_table(
         "elapsed_s": time.time() - t0,
     }
     if out is not None:
-        from efold_lib.teleop.measure import write_json
+        from efold_lib.common import write_json
 
-        p = write_json(out, result)
+        p = write_json(result, out)
         p.with_suffix(".md").write_text(pong_markdown(result), encoding="utf-8")
         result["path"] = str(p)
     return result

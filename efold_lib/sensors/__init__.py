@@ -53,8 +53,6 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from efold_lib.sensors.cli import add_cli_commands
-
 _LAZY = {
     # base
     "Reading": "base", "Sensor": "base", "SensorError": "base", "DeviceError": "base", "HoldLast": "base",
@@ -78,10 +76,10 @@ _LAZY = {
     # notebook demo
     "BlockDemo": "demo",
     # printable markers
-    "write_marker": "cli", "photo_markers": "cli", "SHARED_PHOTOS_DIR": "cli",
+    "write_marker": "markers", "photo_markers": "markers", "SHARED_PHOTOS_DIR": "markers",
 }
 
-__all__ = ["add_cli_commands", *_LAZY]
+__all__ = [*_LAZY]
 
 
 def __getattr__(name: str) -> Any:

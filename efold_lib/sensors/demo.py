@@ -8,13 +8,15 @@ from typing import Any
 import cv2
 import numpy as np
 
+from efold_lib.common import DT
 from efold_lib.sensors.aruco import MarkerDetection, draw_detections
 from efold_lib.sensors.camera import simulated_camera_sensor
 from efold_lib.sensors.imu import SimulatedImu
 
 __all__ = ["BlockDemo"]
 
-CONTROL_DT = 0.04
+CONTROL_DT = DT
+"""The demo's step (s): the control period."""
 
 
 class BlockDemo:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from efold_lib.teleop.cli import add_cli_commands
 from efold_lib.teleop.loop import FakeClock, MonotonicClock, StepRecord, TeleopLoop, session_metrics
 from efold_lib.teleop.measure import TABLE_IV_DEFAULT, run_session, table_iv, write_json
 from efold_lib.teleop.operator import StandInOperator
@@ -65,7 +64,6 @@ __all__ = [
     "StandInOperator",
     "StepRecord",
     "TeleopLoop",
-    "add_cli_commands",
     "load_run_log",
     "make_source",
     "run_session",

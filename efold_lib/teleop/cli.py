@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from efold_lib.common import TABLE_IV_POLICIES
+
 CLI_SOURCES = ("script", "imu", "camera", "csv", "webcam", "imu-stream")
 
 
@@ -50,14 +52,15 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
                         "SafetyConfig.leash)")
     p.add_argument("--keep-seconds", type=_positive_float, default=600.0,
                    help="metrics cover the newest S seconds of records (memory stays bounded; default 600)")
-    p.add_argument("--json", type=Path, default=None, help="write the measurements to this JSON file")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the measurements to this JSON file ('-': stdout)")
     p.set_defaults(func=_cmd_teleop)
 
     q = sub.add_parser("teleop-table", help="Table IV (telemanipulation): stand-in x {imu, camera} x policies")
     q.add_argument("--tests", type=int_at_least(1), default=5)
     q.add_argument("--seconds", type=_positive_float, default=30.0)
     q.add_argument("--sensors", nargs="+", choices=("imu", "camera", "script"), default=["imu", "camera"])
-    q.add_argument("--policies", nargs="+", default=["dense", "sparse", "efold-authors"])
+    q.add_argument("--policies", nargs="+", default=list(TABLE_IV_POLICIES),
+                   help=f"policies (default: {' '.join(TABLE_IV_POLICIES)}; missing ones are skipped)")
     q.add_argument("--seed", type=int_at_least(0), default=0)
     q.add_argument("--lead", type=_nonneg_float, default=0.0,
                    help="command prediction lead (s) of the safety layer in every test (default 0: off)")
@@ -77,7 +80,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
 def _cmd_teleop(args: argparse.Namespace) -> int:
     from efold_lib.cli import CliError
     from efold_lib.policies import PolicyLoadError, load_policy
-    from efold_lib.teleop.measure import run_session, write_json
+    from efold_lib.cli import emit_json, summary_stream
+    from efold_lib.teleop.measure import run_session
     from efold_lib.teleop.safety import SafetyLayer
     from efold_lib.teleop.sources import SourceError
 
@@ -102,10 +106,10 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
         raise
     m["policy"] = args.policy
     if args.json is not None:
-        write_json(args.json, m)
+        emit_json(m, args.json)
     keys = ("source", "policy", "steps", "loop_ms_p50", "loop_ms_p99", "overruns", "mse", "saturation_pct",
             "latency_steps", "latency_s", "dropped", "tipped", "hold_events")
-    print(json.dumps({k: _round(m.get(k)) for k in keys}))
+    print(json.dumps({k: _round(m.get(k)) for k in keys}), file=summary_stream(args.json))
     if m.get("dropped"):
         print("the block was dropped: the loop stopped", file=sys.stderr)
     elif m.get("tipped"):

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.evaluate import json_safe
+from efold_lib.common import atomic_write, write_json
 from efold_lib.metrics import bootstrap_mean_ci
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.teleop.loop import MonotonicClock, TeleopLoop
@@ -38,7 +38,7 @@ TABLE_IV_DEFAULT = RESULTS_DIR / "table4_telemanipulation.json"
 
 TABLE_IV_MD = RESULTS_DIR / "table4_telemanipulation.md"
 PAPER_BEST_HUMAN_ONLINE_MSE = 0.03
-"""The paper's best human-online tracking MSE (dense policy + camera), transcribed from the paper (issue 6)."""
+"""The paper's best human-online tracking MSE (dense policy + camera), transcribed from the paper's Table IV."""
 
 
 def table_iv_path(lead_s: float = 0.0, leash: float = 0.0) -> Path:
@@ -115,18 +115,6 @@ def _mean_std(values: Sequence[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0, "n": int(a.size)}
 
 
-def write_json(path: str | os.PathLike[str], data: Any) -> Path:
-    """Write ``data`` as strict JSON (NaN -> null), atomically; returns the path."""
-    return _write_text_atomic(path, json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
-
-
-def _write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, p)
-    return p
 
 
 def table_iv(
@@ -231,7 +219,7 @@ def table_iv(
         result["missing_policies"] = {**{k: v for k, v in previous.get("missing_policies", {}).items()
                                          if k not in redone}, **missing}
     if out is not None:
-        write_json(out, result)
+        write_json(result, out)
         result["path"] = str(out)
     if keep_traces:
         result["traces"] = traces
@@ -381,4 +369,4 @@ def write_table_iv_markdown(out: str | os.PathLike[str] = TABLE_IV_MD,
     results = [json.loads(Path(p).read_text(encoding="utf-8")) for p in paths]
     if not results:
         raise FileNotFoundError(f"no Table IV JSON to render (looked in {RESULTS_DIR})")
-    return _write_text_atomic(out, table_iv_markdown(results))
+    return atomic_write(out, table_iv_markdown(results))

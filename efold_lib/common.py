@@ -1,0 +1,198 @@
+"""Helpers and constants shared by the library: one of each, imported from here.
+
+* :data:`DT` -- the control period (s); every module that converts steps to seconds uses this one.
+* Seed ranges -- the first environment seed of each use, apart from one another so that no table scores a
+  policy on the trials it was picked on (:data:`VALIDATION_SEED`, :data:`TEST_SEED`, :data:`SELECTION_SEED`,
+  :data:`SCREEN_SEED`).
+* Thresholds -- the rotation errors (rad) at which success is recorded (:data:`SUCCESS_THRESHOLDS`).
+* :func:`finite_or_none` -- the one finite-number check (never raises).
+* :func:`json_safe`, :func:`write_json` and :func:`atomic_write` -- strict JSON data, one JSON writer (``"-"``:
+  stdout), and the atomic file write both of them use.
+* :func:`machine_info` -- where and with what a result was measured.
+
+Nothing here imports the rest of the library (but :mod:`efold_lib.paths`), so every module can import it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+from collections.abc import Callable, Mapping
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from efold_lib.paths import REPO_DIR
+
+__all__ = [
+    "CONTROL_HZ",
+    "DT",
+    "SCREEN_SEED",
+    "SELECTION_SEED",
+    "STDOUT",
+    "SUCCESS_THRESHOLDS",
+    "TABLE_IV_POLICIES",
+    "TEST_SEED",
+    "VALIDATION_SEED",
+    "atomic_write",
+    "finite_or_none",
+    "json_safe",
+    "json_text",
+    "machine_info",
+    "write_json",
+]
+
+# --------------------------------------------------------------------------- time
+DT: float = 0.04
+"""Control period in seconds: 20 MuJoCo substeps of 2 ms, so control runs at :data:`CONTROL_HZ`."""
+CONTROL_HZ: float = 25.0
+"""Control rate in Hz (``1 / DT``)."""
+
+# --------------------------------------------------------------------------- seed ranges (environment seeds)
+VALIDATION_SEED: int = 10_000
+"""First seed of training's validation (trial ``i`` uses ``VALIDATION_SEED + i``; 50 trials by default)."""
+TEST_SEED: int = 20_000
+"""First seed of the test protocols behind the tables (Tables II and III, the success rates)."""
+SELECTION_SEED: int = 30_000
+"""First seed of the selection set that ranks a run's kept epochs (``evaluate --rank``)."""
+SCREEN_SEED: int = 50_000
+"""First seed of the screen that gates a candidate before the tables (``evaluate --screen``)."""
+
+# --------------------------------------------------------------------------- thresholds
+SUCCESS_THRESHOLDS: tuple[float, float] = (0.1, 0.05)
+"""Rotation errors (rad) under which a goal counts as achieved in the recorded success rates: upstream's
+0.1 rad and the dense reward's 0.05 rad."""
+
+
+# --------------------------------------------------------------------------- policies of the tables
+TABLE_IV_POLICIES: tuple[str, ...] = ("dense", "sparse", "mixed", "efold-authors", "best")
+"""The policies of Table IV by default, both parts (``teleop-table`` and ``pong-table``)."""
+
+
+# --------------------------------------------------------------------------- numbers
+def finite_or_none(value: Any) -> float | None:
+    """``float(value)`` when ``value`` is a finite real number, else ``None``; never raises.
+
+    ``None``, booleans, text and bytes are not numbers here, NaN and infinities are not finite.
+    """
+    if value is None or isinstance(value, (bool, np.bool_, str, bytes)):
+        return None
+    try:
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+# --------------------------------------------------------------------------- JSON and files
+STDOUT = "-"
+"""The output name that means standard output (every ``--json`` accepts it)."""
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` as strict-JSON data: numpy scalars and arrays to Python, NaN/inf to ``None``, paths to str."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return finite_or_none(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def json_text(data: Any) -> str:
+    """``data`` as indented strict JSON (NaN/inf written as ``null``), with a final newline."""
+    return json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n"
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any] | str | bytes) -> Path:
+    """Write ``path`` all at once: to a temp file in the same folder, flushed and synced, then ``os.replace``.
+
+    ``write`` is the content (``str``, written as UTF-8, or ``bytes``) or a callable that writes to the
+    binary file object it is given (``lambda f: torch.save(obj, f)``). A reader never sees a half-written
+    file, and a failed write leaves the old one in place (the temp file is removed). Parent folders are
+    created; the file gets the usual mode (``0o666`` less the umask). Returns the path.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(write, str):
+        data = write.encode("utf-8")
+        write = lambda f: f.write(data)  # noqa: E731
+    elif isinstance(write, (bytes, bytearray)):
+        blob = bytes(write)
+        write = lambda f: f.write(blob)  # noqa: E731
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp creates 0600
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return p
+
+
+def write_json(data: Any, out: str | os.PathLike[str]) -> Path | None:
+    """Write ``data`` as indented strict JSON to ``out``, atomically; ``"-"`` writes it to stdout.
+
+    Returns the path written (``None`` for stdout).
+    """
+    text = json_text(data)
+    if os.fspath(out) == STDOUT:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return None
+    return atomic_write(out, text)
+
+
+def machine_info() -> dict[str, Any]:
+    """Where and with what a result was measured: platform, CPU count, library versions, UTC time, git commit."""
+    import mujoco
+
+    info: dict[str, Any] = {
+        "utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "mujoco": mujoco.__version__,
+    }
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    head = REPO_DIR / ".git" / "HEAD"
+    try:
+        ref = head.read_text().strip()
+        if ref.startswith("ref: "):
+            ref = (REPO_DIR / ".git" / ref[5:]).read_text().strip()
+        info["git_commit"] = ref
+    except OSError:
+        info["git_commit"] = None
+    return info

@@ -1,0 +1,217 @@
+"""``python -m efold_lib evaluate | track | tables``: the evaluation's command line.
+
+::
+
+    evaluate --policy NAME_OR_PATH --protocol sinusoid|step|validation|standard|all
+             [--trials N] [--seed S] [--workers W] [--json OUT|-]
+    evaluate --rank POLICY ... [--protocol validation|standard] [--trials N] [--json OUT|-]
+    evaluate --screen POLICY ... [--reference POLICY|none] [--sinusoid-trials N] [--step-trials N]
+    track [GOALS.csv | --goals GOALS.csv] --policy NAME_OR_PATH [--initial-angle A]
+          [--seed S] [--json OUT|-] [--plot OUT.png] [--trace]
+    tables [--policies NAME ...] [--out DIR] [--trials N] [--workers W] [--from-json]
+
+Bad input exits with status 2 and one line (:class:`efold_lib.cli.CliError`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from efold_lib.cli import CliError, emit_json, float_arg, int_arg, load_policy_arg
+from efold_lib.common import SCREEN_SEED, SELECTION_SEED, machine_info
+from efold_lib.evaluation.parallel import ENGINES
+from efold_lib.evaluation.protocols import evaluate_policy, run_protocol, track_goals
+from efold_lib.evaluation.reporting import TABLE_POLICIES, available_table_policies, write_results, write_tables
+from efold_lib.evaluation.selection import (
+    RANK_PROTOCOLS,
+    RANK_TRIALS,
+    SCREEN_SINUSOID_TRIALS,
+    SCREEN_STEP_TRIALS,
+    rank_policies,
+    screen_policies,
+)
+from efold_lib.evaluation.trials import DEFAULT_SEED, DEFAULT_TRIALS, PROTOCOLS
+from efold_lib.paths import RESULTS_DIR
+
+__all__ = ["add_cli_commands"]
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.rank:
+        return _cmd_rank(args)
+    if args.screen:
+        return _cmd_screen(args)
+    if args.reference is not None:
+        raise CliError("--reference goes with --screen")
+    protocol = args.protocol or "all"
+    if protocol not in (*PROTOCOLS, "all"):
+        raise CliError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}, all")
+    trials = int_arg(args.trials, "--trials", 1)
+    seed = int_arg(args.seed, "--seed", 0) if args.seed is not None else DEFAULT_SEED
+    workers = int_arg(args.workers, "--workers", 1)
+    load_policy_arg(args.policy)  # a bad name or path fails here, before any worker starts
+    progress = not args.no_progress
+    if protocol == "all":
+        data = evaluate_policy(args.policy, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                               ray_address=args.ray_address, progress=progress)
+    else:
+        data = run_protocol(args.policy, protocol, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                            ray_address=args.ray_address, progress=progress)
+        data["trials_paper"] = DEFAULT_TRIALS[protocol]
+        data["machine"] = machine_info()
+    emit_json(data, args.json)
+    return 0
+
+
+def _cmd_rank(args: argparse.Namespace) -> int:
+    protocol = args.protocol or "validation"
+    if protocol not in RANK_PROTOCOLS:
+        raise CliError(f"--rank ranks on validation or standard, got {protocol!r}")
+    trials = int_arg(args.trials, "--trials", 1) if args.trials is not None else RANK_TRIALS
+    seed = int_arg(args.seed, "--seed", 0) if args.seed is not None else SELECTION_SEED
+    workers = int_arg(args.workers, "--workers", 1)
+    for spec in args.rank:
+        load_policy_arg(spec)  # every candidate loads before the first trial runs
+    ranking = rank_policies(args.rank, protocol=protocol, trials=trials, seed=seed, workers=workers,
+                            engine=args.engine, ray_address=args.ray_address, progress=not args.no_progress)
+    emit_json({"ranking": ranking, "machine": machine_info()}, args.json)
+    return 0
+
+
+def _cmd_screen(args: argparse.Namespace) -> int:
+    if args.protocol is not None or args.trials is not None:
+        raise CliError("--screen runs its own sinusoid and step trials; use --sinusoid-trials / --step-trials")
+    seed = int_arg(args.seed, "--seed", 0) if args.seed is not None else SCREEN_SEED
+    workers = int_arg(args.workers, "--workers", 1)
+    sin_n = int_arg(args.sinusoid_trials, "--sinusoid-trials", 1)
+    step_n = int_arg(args.step_trials, "--step-trials", 1)
+    reference = None if args.reference in ("none", "") else (args.reference or "efold-authors")
+    for spec in [*args.screen, *([reference] if reference else [])]:
+        load_policy_arg(spec)
+    data = screen_policies(args.screen, reference=reference, sinusoid_trials=sin_n, step_trials=step_n, seed=seed,
+                           workers=workers, progress=not args.no_progress)
+    data["machine"] = machine_info()
+    emit_json(data, args.json)
+    return 0
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from efold_lib.goals import load_csv
+
+    files = [f for f in (args.goals_file, args.goals) if f is not None]
+    if not files:
+        raise CliError("track needs a goal CSV (GOALS.csv or --goals FILE)")
+    if len(files) == 2 and files[0] != files[1]:
+        raise CliError("give the goal CSV once (either GOALS.csv or --goals)")
+    path = files[0]
+    try:
+        rec = load_csv(path)
+    except OSError as exc:
+        raise CliError(f"cannot read goals {path}: {exc.strerror or exc}".splitlines()[0]) from None
+    except ValueError as exc:  # load_csv's messages name the file and the line
+        raise CliError((str(exc) or f"cannot read goals {path}").splitlines()[0]) from None
+    initial = float_arg(args.initial_angle, "--initial-angle")
+    seed = int_arg(args.seed, "--seed", 0)
+    policy = load_policy_arg(args.policy)
+    data, r = track_goals(policy, rec.samples, initial_angle=initial, seed=seed, trace=args.trace)
+    data["policy"] = args.policy
+    data["goals_file"] = str(path)
+    if args.plot:
+        from efold_lib import plots
+
+        ax = plots.plot_tracking(r, title=f"{args.policy} on {Path(path).name}")
+        try:
+            Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+            ax.figure.savefig(args.plot, dpi=120, bbox_inches="tight")
+        except (OSError, ValueError) as exc:
+            raise CliError(f"cannot write plot {args.plot}: {exc}".splitlines()[0]) from None
+        finally:
+            import matplotlib.pyplot as plt
+
+            plt.close(ax.figure)
+        data["plot"] = str(args.plot)
+    emit_json(data, args.json)
+    return 0
+
+
+def _cmd_tables(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if args.from_json:
+        try:
+            path = write_tables(out, policies=args.policies)
+        except (ValueError, OSError) as exc:
+            raise CliError(str(exc).splitlines()[0]) from None
+        print(path)
+        return 0
+    names = args.policies or available_table_policies()
+    for name in names:
+        load_policy_arg(name)
+    trials = int_arg(args.trials, "--trials", 1)
+    seed = int_arg(args.seed, "--seed", 0)
+    workers = int_arg(args.workers, "--workers", 1)
+    paths = write_results(names, out, trials=trials, seed=seed, workers=workers, engine=args.engine,
+                          ray_address=args.ray_address, progress=not args.no_progress)
+    for p in paths.values():
+        print(p)
+    return 0
+
+
+def _engine_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--engine", choices=list(ENGINES), default="local",
+                   help="spawned process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')")
+    p.add_argument("--ray-address", default=None,
+                   help="with --engine ray: join this cluster ('auto', 'ray://HEAD:10001'); default: local Ray")
+
+
+def add_cli_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``evaluate``, ``track`` and ``tables`` to ``python -m efold_lib`` (called by :mod:`efold_lib.cli`)."""
+    p = sub.add_parser("evaluate", help="run a test protocol (sinusoid, step, validation, standard, all) -> JSON")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--policy", help="policy name (efold-authors, dense, ...) or path")
+    who.add_argument("--rank", nargs="+", metavar="POLICY",
+                     help="rank several policies (e.g. a run's top/epoch_* folders) on one selection set of "
+                          f"validation (default) or standard trials; default seed {SELECTION_SEED}, {RANK_TRIALS} trials")
+    who.add_argument("--screen", nargs="+", metavar="POLICY",
+                     help="screen several policies against the targets' gate (sinusoid and step trials, seed "
+                          f"{SCREEN_SEED} by default, MSE and |latency| against --reference); see screen_policies")
+    p.add_argument("--reference", default=None,
+                   help="with --screen: the policy to beat (default efold-authors; 'none': no comparison)")
+    p.add_argument("--sinusoid-trials", default=str(SCREEN_SINUSOID_TRIALS),
+                   help=f"with --screen: trials per sinusoid condition (default {SCREEN_SINUSOID_TRIALS})")
+    p.add_argument("--step-trials", default=str(SCREEN_STEP_TRIALS),
+                   help=f"with --screen: step trials (default {SCREEN_STEP_TRIALS})")
+    p.add_argument("--protocol", default=None,
+                   help="sinusoid | step | validation | standard | all (default all; with --rank: validation)")
+    p.add_argument("--trials", default=None,
+                   help="trials (per sinusoid condition); default the paper's: "
+                        + ", ".join(f"{k} {n}" for k, n in DEFAULT_TRIALS.items()))
+    p.add_argument("--seed", default=None, help=f"first environment seed (default {DEFAULT_SEED})")
+    p.add_argument("--workers", default="1", help="worker processes (default 1)")
+    _engine_args(p)
+    p.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_evaluate)
+
+    t = sub.add_parser("track", help="track a goal CSV (one goal angle in rad per 0.04 s step) -> metrics JSON")
+    t.add_argument("goals_file", nargs="?", default=None, metavar="GOALS.csv", help="goal CSV (see goals.load_csv)")
+    t.add_argument("--goals", default=None, metavar="FILE", help="goal CSV (same as the positional argument)")
+    t.add_argument("--policy", required=True, help="policy name or path")
+    t.add_argument("--initial-angle", default=None, help="initial block angle in rad (default: the first goal)")
+    t.add_argument("--seed", default="0", help="environment seed (default 0)")
+    t.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
+    t.add_argument("--plot", default=None, metavar="OUT.png", help="also save a goal/angle plot")
+    t.add_argument("--trace", action="store_true", help="include the per-step goal, angle and actions")
+    t.set_defaults(func=_cmd_track)
+
+    b = sub.add_parser("tables", help="evaluate the table policies on every protocol; write data/results/*.json and tables.md")
+    b.add_argument("--policies", nargs="+", default=None,
+                   help=f"default: {' '.join(TABLE_POLICIES)} (those present)")
+    b.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
+    b.add_argument("--trials", default=None, help="one trial count for every protocol (default: the paper's)")
+    b.add_argument("--seed", default=str(DEFAULT_SEED), help=f"first environment seed (default {DEFAULT_SEED})")
+    b.add_argument("--workers", default="1", help="worker processes (default 1)")
+    _engine_args(b)
+    b.add_argument("--from-json", action="store_true", help="only re-render tables.md from the JSONs in --out")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=_cmd_tables)
