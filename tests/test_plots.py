@@ -156,3 +156,42 @@ def test_backend_is_chosen_only_when_unset(prelude, env_backend, expected):
     code = f"import matplotlib\n{prelude}\nimport efold_lib.plots\nprint(matplotlib.get_backend().lower())"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == expected
+
+
+# ---------------------------------------------------------------------------- palette and alt text
+def test_palette_colours_as_rgb_and_in_plot_tracking():
+    from matplotlib.colors import to_hex
+
+    assert set(plots.PALETTE) == {"block", "goal", "operator", "hold"}
+    assert plots.rgb("goal").tolist() == [255, 127, 14] and plots.rgb("block").dtype == np.uint8
+    for name, hex_colour in plots.PALETTE.items():
+        assert "#" + "".join(f"{v:02x}" for v in plots.rgb(name)) == hex_colour.lower()
+    with pytest.raises(ValueError, match="no colour 'ball'"):
+        plots.rgb("ball")
+    lines = _lines(plots.plot_tracking(_fake_rollout()))
+    assert to_hex(lines[plots.GOAL_LABEL].get_color()) == plots.PALETTE["goal"]
+    assert to_hex(lines[plots.ANGLE_LABEL].get_color()) == plots.PALETTE["block"]
+
+
+def test_figure_bundle_carries_the_alt_text_and_the_png():
+    import base64
+
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([0, 1], [0, 1])
+    bundle = plots.figure_bundle(fig, 'A rising "line"\n from 0 to 1 <rad>')
+    assert bundle["text/plain"] == 'A rising "line" from 0 to 1 <rad>'
+    assert 'alt="A rising &quot;line&quot; from 0 to 1 &lt;rad&gt;"' in bundle["text/html"]
+    png = base64.b64decode(bundle["image/png"])
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and bundle["image/png"] in bundle["text/html"]
+    for bad in ("", "   ", None):
+        with pytest.raises(ValueError, match="alt text"):
+            plots.figure_bundle(fig, bad)
+
+
+def test_show_figure_displays_once_and_closes_the_figure(monkeypatch):
+    shown = []
+    monkeypatch.setattr("IPython.display.display", lambda obj, raw=False: shown.append((obj, raw)))
+    fig, ax = plt.subplots()
+    plots.show_figure(ax, "An empty plot.")
+    assert len(shown) == 1 and shown[0][1] is True and shown[0][0]["text/plain"] == "An empty plot."
+    assert not plt.fignum_exists(fig.number)

@@ -70,7 +70,10 @@ class AppState:
         if new is None:
             raise AppStateError(self._refusal(event))
         old, self.state = self.state, new
-        self.reason = reason if new == "ended" else None if new != old else self.reason
+        if event == "end":
+            self.reason = reason
+        elif new != old:
+            self.reason = None
         self.history.append((event, old, new))
         return new
 

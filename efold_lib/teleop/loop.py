@@ -47,7 +47,7 @@ from efold_lib.goals import DT
 from efold_lib.teleop.safety import SafetyLayer
 from efold_lib.teleop.sources import Command
 
-__all__ = ["Clock", "FakeClock", "MonotonicClock", "StepRecord", "TeleopLoop", "session_metrics"]
+__all__ = ["Clock", "FakeClock", "MonotonicClock", "StepRecord", "TeleopLoop", "session_metrics", "timing_verdict"]
 
 SATURATION_LEVEL = 0.99
 
@@ -161,6 +161,31 @@ def session_metrics(
     else:
         out["mse_operator"] = out["latency_operator_steps"] = out["latency_operator_s"] = math.nan
     return out
+
+
+def timing_verdict(m: dict[str, Any], target_ms: float = 10.0, load: float | None = None,
+                   cores: int | None = None) -> str:
+    """A sentence on a session's compute-time p99 (``m["loop_ms_p99"]``, ``m["overruns"]``) against ``target_ms``.
+
+    A miss names the machine's load (``load``: the 1-minute load average, default :func:`os.getloadavg`; ``cores``:
+    default :func:`os.cpu_count`): with other processes on every core the p99 measures preemption, not the loop.
+    """
+    import os
+
+    p99 = float(m["loop_ms_p99"])
+    if not math.isfinite(p99):
+        raise ValueError("the session has no timed steps")
+    over = int(m.get("overruns", 0))
+    if p99 <= target_ms:
+        return f"p99 {p99:.1f} ms: within the {target_ms:g} ms target ({over} overruns of the 40 ms budget)"
+    if load is None:
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    cores = cores or os.cpu_count() or 1
+    why = (f"the machine was busy (load average {load:.1f} on {cores} cores): other processes preempted the loop, so "
+           "this p99 measures the machine, not the loop; rerun on an idle machine to check the target"
+           if math.isfinite(load) and load >= 0.75 * cores else
+           f"the machine was not busy (load average {load:.1f} on {cores} cores): the loop itself is too slow here")
+    return f"p99 {p99:.1f} ms misses the {target_ms:g} ms target ({over} overruns of the 40 ms budget); {why}"
 
 
 class TeleopLoop:
