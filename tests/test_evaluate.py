@@ -157,7 +157,7 @@ def test_tables_put_the_paper_rows_in_as_printed(tmp_path: Path) -> None:
     assert "| 0.5 | 0.1 | paper (dense) | | 0.01 | -1.93 | -0.077 | 6.75 | 666.92 | |" in text
     assert "| paper (sparse) | | 163 | 109 | -1.43 | -1.51 | | |" in text
     rows = json.loads((tmp_path / "tables.json").read_text())
-    assert rows["policies"] == ["mine"] and rows["paper_source"] == str(PAPER_TABLES_JSON)
+    assert rows["policies"] == ["mine"] and rows["paper_source"] == "../shared/paper/efold-tables.json"
     paper = [r for r in rows["table2"] if r["paper"]]
     # every paper cell is the number printed in the paper, none typed here and none left out
     for src in ("Dense", "Sparse"):

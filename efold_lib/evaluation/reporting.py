@@ -17,13 +17,13 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from efold_lib.common import DT, atomic_write, write_json
 from efold_lib.evaluation.protocols import evaluate_policy
 from efold_lib.evaluation.trials import DEFAULT_SEED, PROTOCOLS, SINUSOID_CONDITIONS, STEP_KEYS, TRACKING_KEYS
+from efold_lib.paper import PaperTables, load_paper_tables
 from efold_lib.paths import PAPER_TABLES_JSON, RESULTS_DIR
 
 __all__ = [
@@ -37,55 +37,11 @@ PAPER_POLICIES: tuple[str, ...] = ("dense", "sparse")
 """The paper's two policies, in its tables' order."""
 
 
-@dataclass
-class PaperTables:
-    """The paper's Tables II and III as printed (from :func:`load_paper_tables`), or why they are missing."""
-
-    table2: dict[str, dict[tuple[float, float], dict[str, float]]] = field(default_factory=dict)
-    """Per policy (``dense``, ``sparse``) and (alpha rad, omega rad/step): ``{"mse", "latency_steps",
-    "saturation_pct", "energy_per_100_steps"}`` (the paper's MSE, L in steps, saturation in %, mean energy)."""
-    table3: dict[str, dict[str, float]] = field(default_factory=dict)
-    """Per policy: ``{"tp_steps", "tst_steps", "overshoot_pct", "ess_pct"}``."""
-    source: str | None = None
-    """The file the numbers came from; ``None`` when there are none."""
-    missing: str | None = None
-    """Why there are no paper rows (``None`` when there are)."""
-
-
-_TABLE_II_FIELDS = {"mse": "mse", "latency_steps": "latency_steps", "saturation_pct": "sat_pct",
-                    "energy_per_100_steps": "energy"}
-_TABLE_III_FIELDS = {"tp_steps": "tp_steps", "tst_steps": "tst_steps", "overshoot_pct": "os_pct",
-                     "ess_pct": "ess_pct"}
-
-
-def load_paper_tables(path: str | os.PathLike[str] = PAPER_TABLES_JSON) -> PaperTables:
-    """The paper's Tables II and III from ``path`` (the layout of ``../shared/paper/efold-tables.json``).
-
-    An absent file gives empty tables whose ``missing`` says so (the tables are then written without paper
-    rows); a file that is there but unreadable or not in that layout raises ``ValueError``.
-    """
-    p = Path(path)
-    if not p.is_file():
-        return PaperTables(missing=f"the paper's numbers ({p.name}, expected at {p}) are not in this checkout")
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-        t2: dict[str, dict[tuple[float, float], dict[str, float]]] = {}
-        for row in data["table_II_sinusoid_200_tests"]:
-            cell = (float(row["alpha"]), float(row["omega"]))
-            t2.setdefault(str(row["policy"]).lower(), {})[cell] = {
-                ours: float(row[theirs]) for ours, theirs in _TABLE_II_FIELDS.items()}
-        t3 = {str(row["policy"]).lower(): {ours: float(row[theirs]) for ours, theirs in _TABLE_III_FIELDS.items()}
-              for row in data["table_III_step_200_tests"]}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{p}: not the paper's tables ({type(exc).__name__}: {exc})") from None
-    return PaperTables(table2=t2, table3=t3, source=str(p))
-
-
 def paper_note(paper: PaperTables) -> str:
     """The tables' sentence about their paper rows: where the numbers come from, or why there are none."""
     if paper.missing:
         return f"No paper rows: {paper.missing}."
-    return (f"Paper rows: the numbers as printed in the paper's Tables II and III (from {Path(paper.source or '').name}"
+    return (f"Paper rows: the numbers as printed in the paper's Tables II and III (from {paper.source}"
             "), 200 tests per policy. Its MSE column says rad; its energy is its mean energy Ē; its t_p and t_st "
             "seem counted from the episode start (subtract 50 steps to compare with ours, counted from the onset). "
             "L (s) of a paper row is its L in steps × 0.04 s.")

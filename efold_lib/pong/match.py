@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from efold_lib.goals import DT
+from efold_lib.paper import load_paper_tables
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.pong.game import Joystick, PongConfig, PongGame
 from efold_lib.pong.player import DEFAULT_FEEDBACK_GAIN, StandInPlayer
@@ -43,14 +44,10 @@ PONG_SENSORS: tuple[str, ...] = ("imu", "camera", "none")
 """``none``: the operator's true angle, no sensor model (for comparisons only; the paper used IMU and camera)."""
 PONG_TABLE_DEFAULT = RESULTS_DIR / "table4_pong.json"
 
-PAPER_PONG: dict[str, dict[str, int]] = {
-    "direct": {"hits": 25, "failures": 0},
-    "dense+camera": {"hits": 23, "failures": 2},
-    "dense+imu": {"hits": 20, "failures": 3},
-    "sparse+camera": {"hits": 13, "failures": 7},
-    "sparse+imu": {"hits": 11, "failures": 2},
-}
-"""EFOLD, Table IV (Pong part): totals over 5 games with a human operator, as printed in the paper."""
+_PAPER = load_paper_tables()
+PAPER_PONG: dict[str, dict[str, int]] = _PAPER.pong
+"""EFOLD, Table IV (Pong part): totals over 5 games with a human operator, as printed in the paper (``direct``,
+``dense+camera``, ...; read from ``../shared/paper/efold-tables.json``, empty when that file is absent)."""
 
 
 def _make_source(sensor: str, player: StandInPlayer, seed: int) -> Any:
@@ -352,7 +349,7 @@ def pong_markdown(result: dict[str, Any]) -> str:
         t = r["totals"]
         key = "direct" if r["control"] == "direct" else f"{r['policy']}+{r['sensor']}"
         paper = result["paper"].get(key)
-        ptxt = f"{paper['hits']} / {paper['failures']}" if paper else "not in the paper"
+        ptxt = f"{paper['hits']} / {paper['failures']}" if paper else ("not in the paper" if result["paper"] else "")
         ratio = t.get("hits_vs_direct")
         rtxt = f"{100 * ratio:.0f} %" if isinstance(ratio, float) and math.isfinite(ratio) else "n/a"
         lines.append(f"| {r['control']} | {r['sensor']} | {r['policy'] or '-'} | {t['hits']} | {t['failures']} | "
@@ -362,6 +359,8 @@ def pong_markdown(result: dict[str, Any]) -> str:
         lines += ["", f"Target (best policy, camera: hits within 10 % of direct play, no drops): "
                       f"{tg['hits']} vs {tg['direct_hits']} hits ({100 * tg['hits_vs_direct']:.0f} %), "
                       f"{tg['drops']} drops: **{'met' if tg['met'] else 'not met'}**."]
+    if not result["paper"]:
+        lines += ["", f"No paper column: {_PAPER.missing or 'the paper numbers were not recorded with this table'}."]
     if result.get("missing_policies"):
         lines += ["", "Missing policies: " + "; ".join(result["missing_policies"])]
     return "\n".join(lines) + "\n"

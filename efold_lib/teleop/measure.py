@@ -23,6 +23,7 @@ import numpy as np
 
 from efold_lib.common import atomic_write, write_json
 from efold_lib.metrics import bootstrap_mean_ci
+from efold_lib.paper import load_paper_tables
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.teleop.loop import MonotonicClock, TeleopLoop
 from efold_lib.teleop.operator import StandInOperator
@@ -37,8 +38,10 @@ TABLE_IV_DEFAULT = RESULTS_DIR / "table4_telemanipulation.json"
 
 
 TABLE_IV_MD = RESULTS_DIR / "table4_telemanipulation.md"
-PAPER_BEST_HUMAN_ONLINE_MSE = 0.03
-"""The paper's best human-online tracking MSE (dense policy + camera), transcribed from the paper's Table IV."""
+_PAPER = load_paper_tables()
+PAPER_BEST_HUMAN_ONLINE_MSE: float | None = _PAPER.table4.get("dense+camera", {}).get("mse")
+"""The paper's best human-online tracking MSE (dense policy + camera) in its Table IV, from
+``../shared/paper/efold-tables.json`` (``None`` when that file is absent)."""
 
 
 def table_iv_path(lead_s: float = 0.0, leash: float = 0.0) -> Path:
@@ -287,7 +290,8 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
                          f"{sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
     lines += _lead_effect_lines(results)
     lines += ["", f"The paper's best human-online MSE (dense policy + camera, a person operating): "
-                  f"{PAPER_BEST_HUMAN_ONLINE_MSE} (transcribed from the paper)."]
+                  f"{PAPER_BEST_HUMAN_ONLINE_MSE:g} (its Table IV)." if PAPER_BEST_HUMAN_ONLINE_MSE is not None
+              else f"No paper number: {_PAPER.missing}."]
     return "\n".join(lines) + "\n"
 
 
