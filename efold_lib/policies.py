@@ -36,7 +36,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
@@ -47,6 +46,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from efold_lib.common import atomic_write, finite_or_none
 from efold_lib.paths import PEERS_DIR, POLICIES_DIR
 
 __all__ = [
@@ -161,10 +161,6 @@ def _check_backend(backend: str) -> None:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def _finite_or_none(value: float) -> float | None:
-    return None if math.isinf(value) else float(value)
-
-
 def _none_to_inf(value: Any) -> float:
     return math.inf if value is None else float(value)
 
@@ -187,30 +183,6 @@ def _jsonable(value: Any, where: str) -> Any:
     if value is None or isinstance(value, (bool, int, str)):
         return value
     raise TypeError(f"{where} is not JSON-serialisable: {type(value).__name__}")
-
-
-def _current_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp creates 0600; use normal file modes
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 # --------------------------------------------------------------------------- models
@@ -445,8 +417,8 @@ class NormalizedMLPPolicy:
     def normalizer(self) -> dict[str, Any]:
         """The sidecar's ``normalizer`` entry (``null`` clip = no clipping)."""
         return {
-            "clip_obs": _finite_or_none(self.clip_obs),
-            "clip_range": _finite_or_none(self.clip_range),
+            "clip_obs": finite_or_none(self.clip_obs),
+            "clip_range": finite_or_none(self.clip_range),
             "order": "x = clip(x, -clip_obs, clip_obs); x = (x - mean) / std; x = clip(x, -clip_range, clip_range)",
             "stats": {"observation": "o_mean/o_std", "desired_goal": "g_mean/g_std", "achieved_goal": "g_mean/g_std"},
         }
@@ -575,8 +547,8 @@ def save_policy_files(
     text = json.dumps(sidecar, indent=2, allow_nan=False) + "\n"
     st_path.parent.mkdir(parents=True, exist_ok=True)
     sc_path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write_bytes(st_path, blob)
-    _atomic_write_bytes(sc_path, text.encode("utf-8"))
+    atomic_write(st_path, blob)
+    atomic_write(sc_path, text.encode("utf-8"))
     return sidecar
 
 

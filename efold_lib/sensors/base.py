@@ -9,6 +9,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from efold_lib.common import finite_or_none
+
 __all__ = [
     "Reading",
     "Sensor",
@@ -37,15 +39,9 @@ def wrap(x: float) -> float:
     return math.pi - (math.pi - x) % TWO_PI
 
 
-def finite_float(value: Any) -> float | None:
-    """``float(value)`` if it is a finite real number, else ``None`` (never raises)."""
-    if isinstance(value, (bool, np.bool_)):
-        return None
-    try:
-        x = float(value)
-    except (TypeError, ValueError, OverflowError):
-        return None
-    return x if math.isfinite(x) else None
+finite_float = finite_or_none
+"""``float(value)`` if it is a finite real number, else ``None`` (never raises): :func:`efold_lib.common.finite_or_none`
+by the name the sensors use."""
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+from efold_lib.common import finite_or_none
 from efold_lib.goals import DT
 
 __all__ = [
@@ -106,15 +107,9 @@ def true_angle_of(operator: Any, t: float) -> Any:
     raise SourceError(f"operator {operator!r} has neither .angle(t), .value nor __call__")
 
 
-def finite_number(x: Any) -> float | None:
-    """``float(x)`` for a finite real number; ``None`` for None, bool, str, bytes, NaN, inf or junk (never raises)."""
-    if isinstance(x, (bool, str, bytes)) or x is None:
-        return None
-    try:
-        v = float(x)
-    except (TypeError, ValueError, OverflowError):
-        return None
-    return v if math.isfinite(v) else None
+finite_number = finite_or_none
+"""``float(x)`` for a finite real number; ``None`` for None, bool, str, bytes, NaN, inf or junk (never raises):
+:func:`efold_lib.common.finite_or_none` by the name the teleoperation code uses."""
 
 
 class SliderSource:
