@@ -81,7 +81,7 @@ _nonneg_int = int_at_least(0)
 
 
 def int_arg(text: str | None, name: str, minimum: int) -> int | None:
-    """An option's text as an integer >= ``minimum`` (``None`` stays ``None``); :class:`CliError` naming it otherwise."""
+    """An option's text as an integer >= ``minimum`` (``None`` stays ``None``); else :class:`CliError` naming it."""
     if text is None:
         return None
     try:
@@ -138,8 +138,14 @@ def _add_average(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_average(args: argparse.Namespace) -> int:
-    from efold_lib.policies import (SAFETENSORS_NAME, PolicyLoadError, average_policies, file_sha256, load_policy,
-                                    save_policy)
+    from efold_lib.policies import (
+        SAFETENSORS_NAME,
+        PolicyLoadError,
+        average_policies,
+        file_sha256,
+        load_policy,
+        save_policy,
+    )
 
     loaded = []
     for name in args.policies:
@@ -169,8 +175,14 @@ def _cmd_average(args: argparse.Namespace) -> int:
 
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_average]
 
-COMMAND_MODULES = ("efold_lib.train_cli", "efold_lib.evaluation.cli", "efold_lib.sensors.cli", "efold_lib.teleop.cli", "efold_lib.pong.cli",
-                   "efold_lib.bench_cli")
+COMMAND_MODULES = (
+    "efold_lib.train_cli",
+    "efold_lib.evaluation.cli",
+    "efold_lib.sensors.cli",
+    "efold_lib.teleop.cli",
+    "efold_lib.pong.cli",
+    "efold_lib.bench_cli",
+)
 """The CLI modules that add their own subcommands through ``add_cli_commands(subparsers)`` (skipped when absent).
 Only CLI modules import this one; the library under them raises ``ValueError`` or its own error types."""
 

@@ -214,6 +214,9 @@ class TrainConfig:
     recipe: str = ""
     """The recipe file this run was made from (:mod:`efold_lib.recipes`; ``""``: settings given by hand). It names
     the run folder, the curve and the policy (:func:`run_name`)."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """The settings given on the command line over the recipe's (field -> value), recorded in the curve's name
+    (:func:`run_name`, except :data:`OPERATIONAL` ones) and in every sidecar."""
 
     @property
     def steps_per_epoch(self) -> int:
@@ -222,6 +225,7 @@ class TrainConfig:
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        d["overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()}
         return d
 
     @classmethod
@@ -874,11 +878,13 @@ def _write_progress(path: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minutes: float | None = None) -> RunResult:
+def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minutes: float | None = None,
+          keep_buffer_at_end: bool = False) -> RunResult:
     """Train (or resume) one run in ``out_dir``; see the module docstring.
 
     ``max_minutes`` stops cleanly after the epoch that crosses that wall-clock budget (for staged runs); so does a
-    :data:`STOP` file in ``out_dir``, which is removed when it is obeyed.
+    :data:`STOP` file in ``out_dir``, which is removed when it is obeyed. ``keep_buffer_at_end`` writes the replay
+    buffer also when ``cfg.epochs`` is reached (a recipe's stage that the next stage goes on from).
     """
     cfg.validate()
     th.set_num_threads(max(1, int(cfg.threads)))
@@ -895,7 +901,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
             raise ValueError(f"{run_dir} holds a run of {saved_cfg.reward}/{saved_cfg.algo}/seed {saved_cfg.seed}")
         now = cfg.to_json()
         changed = {k: (v, now[k]) for k, v in saved_cfg.to_json().items()
-                   if k not in ("epochs", "threads") and v != now[k]}
+                   if k not in ("epochs", "threads", "overrides") and v != now[k]}
         if changed:
             print(f"note: {run_dir} resumes with changed settings: "
                   + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
@@ -987,7 +993,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
             for row, (policy, at) in validator.ready(wait=True):
                 finish(row, policy, at)
             save_checkpoint(run_dir, model, venv, cfg, state)
-        if cfg.keep_buffer and state["epoch"] < cfg.epochs:  # a later stage goes on from this buffer
+        if cfg.keep_buffer and (state["epoch"] < cfg.epochs or keep_buffer_at_end):  # a later stage goes on from it
             save_replay_buffer(run_dir, model, state["env_steps"])
     finally:
         if validator is not None:
@@ -1149,6 +1155,41 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
     return dest
 
 
+OPERATIONAL: tuple[str, ...] = ("epochs", "threads", "compile", "async_validation", "keep_top", "keep_buffer")
+"""Settings that change how a run is carried out, not what it learns: overriding them does not rename the run."""
+
+
+def run_name(cfg: TrainConfig | dict[str, Any]) -> str:
+    """The one name of a run: its folder under ``runs/``, its checkpoint folder under ``data/checkpoints/``, its
+    curve ``data/training/<name>.csv`` and the default name of its shipped policy.
+
+    A recipe run is ``<recipe>-seed<S>``; command-line overrides of settings that change learning are named in it
+    (``paper-sparse-precisionbf16-seed0``). A run from before recipes keeps its old names (``<algo>-<reward>-seed<S>``
+    for the folder, :func:`curve_name` for the curve)."""
+    d = cfg.to_json() if isinstance(cfg, TrainConfig) else cfg
+    if not d.get("recipe"):
+        return f"{d['algo']}-{d['reward']}-seed{d['seed']}"
+    tail = "".join(f"-{k.replace('_', '')}{_name_value(v)}" for k, v in sorted(d.get("overrides", {}).items())
+                   if k not in OPERATIONAL)
+    return f"{d['recipe']}{tail}-seed{d['seed']}"
+
+
+def _name_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, (list, tuple)):
+        return "x".join(map(str, v))
+    return str(v)
+
+
+def curve_file_name(cfg: TrainConfig | dict[str, Any]) -> str:
+    """The curve's file stem in ``data/training/``: :func:`run_name` for a recipe run, :func:`curve_name` before."""
+    d = cfg.to_json() if isinstance(cfg, TrainConfig) else cfg
+    return run_name(d) if d.get("recipe") else curve_name(d)
+
+
 def curve_name(cfg: dict[str, Any]) -> str:
     """The name of a run's curve in ``data/training/``: ``<algo>_<reward>_seed<S>``, plus ``_upstream_goals`` when it
     trained on upstream's held goals instead of the human-like ones, and ``_recipe_clip`` for a dense run with the
@@ -1201,7 +1242,7 @@ def ship_curve(run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
     TRAINING_DIR.mkdir(parents=True, exist_ok=True)
-    dest = TRAINING_DIR / f"{curve_name(cfg)}.csv"
+    dest = TRAINING_DIR / f"{curve_file_name(cfg)}.csv"
     shutil.copy(run_dir / PROGRESS, dest)
     return dest
 

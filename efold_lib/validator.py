@@ -23,6 +23,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from efold_lib.evaluate import sequential_validation, standard_episodes
+
 VALIDATION_KEYS: tuple[str, ...] = ("success_01", "success_005", "drops", "standard_success", "standard_drops")
 """The columns one validation adds to a row of the training curve."""
 
@@ -31,8 +33,6 @@ def validation_numbers(policy: Any, val_trials: int, val_standard_episodes: int,
                        val_env: Any = None, std_env: Any = None) -> dict[str, Any]:
     """The validation columns (:data:`VALIDATION_KEYS`) of ``policy``: the paper's sequential validation of
     ``val_trials`` trials and ``val_standard_episodes`` standard episodes, both from seed ``val_seed``."""
-    from efold_lib.evaluate import sequential_validation, standard_episodes
-
     val = sequential_validation(policy, n_trials=val_trials, seed=val_seed, env=val_env)
     std = standard_episodes(policy, n_episodes=val_standard_episodes, seed=val_seed, env=std_env)
     return {"success_01": val.success_01, "success_005": val.success_005, "drops": val.drops,
