@@ -69,6 +69,8 @@ class PongApp:
         self.new_game_button.on_click(lambda _: self.teleop._safe(self.new_game))
         self.game_image = W.Image(format="jpeg", width=int(size * 4 / 3), height=size)
         self.score = W.HTML()
+        self.game_image.add_class("efold-game")
+        self.score.add_class("efold-score")
         t = self.teleop
         t.actions.update(start=self.start, reset=self.new_game, close=self.close)  # the buttons act on the game
         side = [t.chart_image, t.legend] + ([t.browser_camera] if t.browser_camera is not None else [])

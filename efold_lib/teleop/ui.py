@@ -207,6 +207,10 @@ class TeleopApp:
 
             self.browser_camera = BrowserCamera()
             self.browser_camera.observe(lambda _: self._update_status(), names="status")
+        for widget, css in ((self.slider, "efold-operator"), (self.dropdown, "efold-source"),
+                            (self.image, "efold-view"), (self.chart_image, "efold-chart"),
+                            (self.status, "efold-status")):
+            widget.add_class(css)  # stable handles for the browser test and for styling
         self.buttons = W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button,
                                self.close_button])
         side = [self.chart_image, self.legend] + ([self.browser_camera] if self.browser_camera is not None else [])
@@ -412,11 +416,14 @@ class TeleopApp:
 
     def reset(self) -> None:
         """End the loop's task, reset the environment, the safety layer (clears an e-stop), the sources and the
-        chart. The app is then idle: Start begins a new session at t = 0."""
+        chart, and put the operator slider back on the block's starting angle. The app is then idle: Start begins a
+        new session at t = 0."""
         self.state.fire("reset")
         self._cancel_driver()
         if self._task_alive():
             self.task.cancel()
+        start = self.loop.initial_angle or 0.0
+        self.slider.value = float(min(max(start, self.slider.min), self.slider.max))
         self.loop.reset()
         self.loop.running = False  # a task that has not seen its cancellation yet must not step again
         for src in self._sources.values():
