@@ -103,7 +103,8 @@ class Lab:
                f"--LabApp.user_settings_dir={settings}", f"--LabApp.workspaces_dir={base / 'workspaces'}"]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--allow-root")
-        env = {**os.environ, "EFOLD_SMOKE": "1", "EFOLD_KEEP_APPS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        env = {**os.environ, "EFOLD_SMOKE": "1", "EFOLD_KEEP_APPS": "1",
+               "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
                "JUPYTER_RUNTIME_DIR": str(base / "runtime"), "JUPYTER_CONFIG_DIR": str(base / "config")}
         self.log = open(SHOTS / "jupyterlab.log", "w")
         self.proc = subprocess.Popen(cmd, cwd=self.work, env=env, stdout=self.log, stderr=subprocess.STDOUT,
@@ -157,7 +158,7 @@ class Steps:
         shot = SHOTS / f"{self.prefix}-{self.n:02d}-{re.sub(r'[^a-z0-9]+', '-', name.lower()).strip('-')}.png"
         try:
             yield
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure of a step is reported with the step's name
             with contextlib.suppress(Exception):
                 self.page.screenshot(path=str(shot.with_name("FAILED-" + shot.name)), full_page=False)
             pytest.fail(f"{self.prefix}: step '{name}' failed: {type(exc).__name__}: {exc}", pytrace=False)

@@ -55,7 +55,8 @@ def test_every_figure_is_shown_with_alt_text(path):
         if c["cell_type"] != "code" or not any(f in _code(c) for f in FIGURE_CALLS):
             continue
         made = sum(_code(c).count(f) for f in FIGURE_CALLS)
-        calls = [n for n in ast.walk(_tree(c)) if isinstance(n, ast.Call) and ast.unparse(n.func) == "plots.show_figure"]
+        calls = [n for n in ast.walk(_tree(c))
+                 if isinstance(n, ast.Call) and ast.unparse(n.func) == "plots.show_figure"]
         assert len(calls) == made, f"cell {k}: {made} figure(s), {len(calls)} shown with alt text"
         for call in calls:
             alt = call.args[1] if len(call.args) > 1 else None

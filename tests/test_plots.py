@@ -6,16 +6,18 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-from efold_lib import make_env  # noqa: E402
-from efold_lib import plots  # noqa: E402
-from efold_lib.env import DENSE_THRESHOLD, SPARSE_THRESHOLD, z_quat  # noqa: E402
-from efold_lib.evaluate import Rollout  # noqa: E402
+from efold_lib import (
+    make_env,
+    plots,
+)
+from efold_lib.env import DENSE_THRESHOLD, SPARSE_THRESHOLD, z_quat
+from efold_lib.evaluate import Rollout
 
 
 @pytest.fixture(autouse=True)

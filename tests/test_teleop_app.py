@@ -12,13 +12,13 @@ import pytest
 
 pytest.importorskip("ipywidgets")
 
-from efold_lib import plots  # noqa: E402
-from efold_lib.env import DT  # noqa: E402
-from efold_lib.teleop import StandInOperator  # noqa: E402
-from efold_lib.teleop.appstate import STATES, AppState, AppStateError  # noqa: E402
-from efold_lib.teleop.chart import StripChart  # noqa: E402
-from efold_lib.teleop.loop import timing_verdict  # noqa: E402
-from efold_lib.teleop.ui import SLIDER_HELP, TeleopApp, close_all_apps, status_text  # noqa: E402
+from efold_lib import plots
+from efold_lib.env import DT
+from efold_lib.teleop import StandInOperator
+from efold_lib.teleop.appstate import STATES, AppState, AppStateError
+from efold_lib.teleop.chart import StripChart
+from efold_lib.teleop.loop import timing_verdict
+from efold_lib.teleop.ui import SLIDER_HELP, TeleopApp, close_all_apps, status_text
 
 ZERO = SimpleNamespace(act=lambda obs: np.zeros(20), name="zero")
 
@@ -92,7 +92,7 @@ def test_state_machine_refusals_say_what_to_press():
     st = AppState()
     st.fire("start")
     st.fire("end", "drop: the block left the palm")
-    with pytest.raises(AppStateError, match="drop: the block left the palm.*press Reset"):
+    with pytest.raises(AppStateError, match=r"drop: the block left the palm.*press Reset"):
         st.fire("start")
     st.fire("estop")
     with pytest.raises(AppStateError, match="E-stop is latched: press Reset"):
@@ -234,12 +234,16 @@ def test_operator_slider_allows_fine_control():
 
 
 def test_close_button_and_close_all_apps():
-    a, b = make_app(), make_app()
+    a, b, c = make_app(), make_app(), make_app()
     a.close_button.click()
-    assert a.state.state == "closed"
+    assert a.state.state == "closed" and a.widget.comm is None
     with pytest.raises(AppStateError, match="closed"):
         a.start()
-    assert close_all_apps() >= 1 and b.state.state == "closed"
+    assert close_all_apps(widgets=False) >= 2  # as at kernel shutdown: no more messages to the front end
+    assert b.state.state == c.state.state == "closed" and b.widget.comm is not None
+    from efold_lib.teleop import ui
+
+    assert not {a, b, c} & set(ui._LIVE_APPS)  # closed apps leave the list closed at exit
     a.close()  # twice is fine
 
 

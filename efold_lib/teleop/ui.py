@@ -70,19 +70,20 @@ SLIDER_HELP = ("Fine control: click the slider's handle, then each ← / → key
 _LIVE_APPS: weakref.WeakSet[Any] = weakref.WeakSet()
 
 
-def close_all_apps() -> int:
-    """Close every app that is still open (run at interpreter exit, i.e. kernel shutdown); returns how many."""
+def close_all_apps(widgets: bool = True) -> int:
+    """Close every app that is still open; returns how many. Run at interpreter exit (kernel shutdown) with
+    ``widgets=False``: loops, environments and cameras are closed, the front end is not messaged any more."""
     n = 0
     for app in list(_LIVE_APPS):
         try:
-            app.close()
+            app.close(widgets=widgets)
             n += 1
-        except Exception:  # pragma: no cover - best effort at exit
+        except Exception:  # noqa: BLE001  # pragma: no cover - best effort at exit
             pass
     return n
 
 
-atexit.register(close_all_apps)
+atexit.register(close_all_apps, widgets=False)
 
 
 def status_text(html: str) -> str:
@@ -327,7 +328,7 @@ class TeleopApp:
     async def _run(self, seconds: float | None) -> None:
         try:
             await self.loop.run_async(seconds, realtime=True)
-        except Exception as exc:  # a policy or source that failed: end the session and say why
+        except Exception as exc:  # noqa: BLE001 - a policy or source that failed: end the session and say why
             self.loop.running = False
             if self.state.can("end"):
                 self.state.fire("end", f"error: {type(exc).__name__}: {exc}")
@@ -447,8 +448,8 @@ class TeleopApp:
         m["state"] = self.state.state
         return m
 
-    def close(self) -> None:
-        """Stop, close the environment (if the app made it), the sources and the widgets. Idempotent."""
+    def close(self, widgets: bool = True) -> None:
+        """Stop, close the environment (if the app made it), the sources and (``widgets``) the widgets. Idempotent."""
         if self.state.state == "closed":
             return
         self.state.fire("close")
@@ -460,9 +461,10 @@ class TeleopApp:
         for src in self._sources.values():
             if hasattr(src, "close"):
                 src.close()
-        if self.browser_camera is not None:
-            self.browser_camera.close()
-        self.widget.close()
+        if widgets:
+            if self.browser_camera is not None:
+                self.browser_camera.close()
+            self.widget.close()
         _LIVE_APPS.discard(self)
 
     # ------------------------------------------------------------------ view
