@@ -29,26 +29,23 @@ samples memory and loop timing every few seconds.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import platform
 import resource
-import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from multiprocessing import get_context
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from efold_lib.goals import DT
 
-__all__ = ["MEASUREMENTS", "add_cli_commands", "bench_markdown", "rss_mb", "run_bench", "run_measurement", "soak"]
+__all__ = ["MEASUREMENTS", "bench_markdown", "rss_mb", "run_bench", "run_measurement", "soak"]
 
 SUBSTEPS = 20
 
@@ -192,13 +189,13 @@ def m_policy(seconds: float) -> dict[str, Any]:
         a_th = pol.act_torch(obs) if hasattr(pol, "act_torch") else None
         r: dict[str, Any] = {}
         if a_np is not None:
-            r["numpy_us"] = 1e6 / _rate(lambda: pol.act_numpy(obs), seconds / 4)[0]
+            r["numpy_us"] = 1e6 / _rate(lambda p=pol: p.act_numpy(obs), seconds / 4)[0]
         if a_th is not None:
-            r["torch_us"] = 1e6 / _rate(lambda: pol.act_torch(obs), seconds / 4)[0]
+            r["torch_us"] = 1e6 / _rate(lambda p=pol: p.act_torch(obs), seconds / 4)[0]
         if a_np is not None and a_th is not None:
             r["max_abs_diff"] = float(np.max(np.abs(a_np - a_th)))
             r["numpy_speedup"] = r["torch_us"] / r["numpy_us"]
-        r["act_us"] = 1e6 / _rate(lambda: pol.act(obs), seconds / 4)[0]
+        r["act_us"] = 1e6 / _rate(lambda p=pol: p.act(obs), seconds / 4)[0]
         out[name] = r
     env.close()
     return out

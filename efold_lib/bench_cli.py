@@ -63,11 +63,32 @@ def _cmd_soak(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.seconds) and args.seconds > 0) or not (math.isfinite(args.sample) and args.sample > 0):
         raise CliError("--seconds and --sample must be positive numbers")
-    res = soak(args.seconds, args.source, args.policy, realtime=not args.fast, sample_s=args.sample,
-               reset_on_drop=not args.stop_on_drop, progress=lambda s: print(s, file=sys.stderr))
+    res = soak(
+        args.seconds,
+        args.source,
+        args.policy,
+        realtime=not args.fast,
+        sample_s=args.sample,
+        reset_on_drop=not args.stop_on_drop,
+        progress=lambda s: print(s, file=sys.stderr),
+    )
     if args.json is not None:
         emit_json(res, args.json)
-    keys = ("steps", "loop_ms_p50", "loop_ms_p99", "overruns", "late_steps", "drops", "rss_mb_start", "rss_mb_end",
-            "rss_growth_mb", "rss_growth_after_window_mb", "p50_first", "p50_last", "p50_drift", "dropped")
+    keys = (
+        "steps",
+        "loop_ms_p50",
+        "loop_ms_p99",
+        "overruns",
+        "late_steps",
+        "drops",
+        "rss_mb_start",
+        "rss_mb_end",
+        "rss_growth_mb",
+        "rss_growth_after_window_mb",
+        "p50_first",
+        "p50_last",
+        "p50_drift",
+        "dropped",
+    )
     print(json.dumps({k: res.get(k) for k in keys}), file=summary_stream(args.json))
     return 0

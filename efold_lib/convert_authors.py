@@ -55,23 +55,32 @@ def main(argv: list[str] | None = None) -> int:
     """Convert, verify and report; returns a process exit code."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", type=Path, default=AUTHORS_PT, help="the authors' .pt (default: %(default)s)")
-    parser.add_argument("--force", action="store_true", help="convert even if the source SHA-256 is not the released one")
+    parser.add_argument(
+        "--force", action="store_true", help="convert even if the source SHA-256 is not the released one"
+    )
     args = parser.parse_args(argv)
 
     pt_sha = file_sha256(args.source)
     if pt_sha != EXPECTED_PT_SHA256 and not args.force:
-        print(f"error: {args.source} has SHA-256 {pt_sha}, expected {EXPECTED_PT_SHA256} (use --force)", file=sys.stderr)
+        print(
+            f"error: {args.source} has SHA-256 {pt_sha}, expected {EXPECTED_PT_SHA256} (use --force)", file=sys.stderr
+        )
         return 1
 
     o_mean, o_std, g_mean, g_std, state = load_legacy_checkpoint(args.source)  # weights-only
     policy = policy_from_legacy_checkpoint(args.source, name="efold-authors")
-    layer_sizes = [[int(state[f"{n}.weight"].shape[1]), int(state[f"{n}.weight"].shape[0])] for n in policy.actor.layer_names]
+    layer_sizes = [
+        [int(state[f"{n}.weight"].shape[1]), int(state[f"{n}.weight"].shape[0])] for n in policy.actor.layer_names
+    ]
 
     st_path = AUTHORS_SAFETENSORS
     sc_path = st_path.with_suffix(".json")
     metadata = {
         "name": "efold-authors",
-        "description": "EFOLD authors' released DDPG+HER actor for HandManipulateBlockRotateZ (trained on v0, runs unchanged on v1)",
+        "description": (
+            "EFOLD authors' released DDPG+HER actor for HandManipulateBlockRotateZ "
+            "(trained on v0, runs unchanged on v1)"
+        ),
         "license": "Apache-2.0",
         "notice": "data/peers/NOTICE.md (keep it with any redistribution)",
         "source": {
@@ -97,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         "layer_sizes": {n: s for n, s in zip(policy.actor.layer_names, layer_sizes)},
         "input_processing": {
             "order": ["observation", "desired_goal"],
-            "steps": "each of observation (61) and desired_goal (7): clip to [-200, 200], (x - mean) / std, clip to [-5, 5]; concatenate [observation, goal]",
+            "steps": (
+                "each of observation (61) and desired_goal (7): clip to [-200, 200], (x - mean) / std, "
+                "clip to [-5, 5]; concatenate [observation, goal]"
+            ),
             "clip_obs": 200.0,
             "clip_range": 5.0,
         },

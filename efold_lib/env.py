@@ -105,7 +105,8 @@ N_ACTIONS = 20
 SPARSE_THRESHOLD, DENSE_THRESHOLD = SUCCESS_THRESHOLDS
 """Rotation errors (rad) of success: the sparse reward's default (upstream's 0.1) and the dense reward's (0.05)."""
 DEFAULT_DROP_HEIGHT = 0.075
-"""World z (m) of the block's centre below which it counts as dropped (it rests near 0.17 m on the palm, 0.025 m on the floor)."""
+"""World z (m) of the block's centre below which it counts as dropped (it rests near 0.17 m on the palm, 0.025 m on
+the floor)."""
 
 RewardType = Literal["dense", "sparse"]
 GoalSource = Callable[[int], float]
@@ -239,8 +240,9 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.max_steps = None if max_steps is None else int(max_steps)
         self.camera = camera
         if not (math.isfinite(float(dense_bonus)) and math.isfinite(float(dense_scale)) and float(dense_scale) > 0):
-            raise ValueError(f"dense_bonus must be finite and dense_scale finite and > 0, got {dense_bonus!r}, "
-                             f"{dense_scale!r}")
+            raise ValueError(
+                f"dense_bonus must be finite and dense_scale finite and > 0, got {dense_bonus!r}, {dense_scale!r}"
+            )
         self.dense_bonus = float(dense_bonus)
         self.dense_scale = float(dense_scale)
         self.drop_height = float(drop_height)
@@ -267,15 +269,28 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         )
         self.render_mode = render_mode
         EzPickle.__init__(
-            self, reward, max_steps, render_mode, width, height, camera, goal_source, initial_angle, dense_bonus,
-            drop_height, terminate_on_drop, dense_scale, drop_fails, sparse_threshold,
+            self,
+            reward,
+            max_steps,
+            render_mode,
+            width,
+            height,
+            camera,
+            goal_source,
+            initial_angle,
+            dense_bonus,
+            drop_height,
+            terminate_on_drop,
+            dense_scale,
+            drop_fails,
+            sparse_threshold,
         )
         self._t = 0
         self._angle = 0.0
         self._yaw = 0.0
         self._goal_angle = 0.0
         self._next_initial_angle: float | None = None
-        self.reward_range = ((-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0))
+        self.reward_range = (-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0)
 
     # ------------------------------------------------------------------ setup
     def _initialize_simulation(self) -> None:
@@ -477,7 +492,9 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError):
-            raise ValueError(f"action must be a numeric array of shape ({N_ACTIONS},), got {type(action).__name__}") from None
+            raise ValueError(
+                f"action must be a numeric array of shape ({N_ACTIONS},), got {type(action).__name__}"
+            ) from None
         if a.shape != (N_ACTIONS,):
             raise ValueError(f"action must have shape ({N_ACTIONS},), got {a.shape}")
         if not np.isfinite(a).all():
@@ -516,7 +533,12 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         return obs, reward, terminated, truncated, info
 
     def _info(
-        self, achieved: np.ndarray, goal: np.ndarray, goal_angle: float, dropped: bool, diverged: bool,
+        self,
+        achieved: np.ndarray,
+        goal: np.ndarray,
+        goal_angle: float,
+        dropped: bool,
+        diverged: bool,
         distance: float | None = None,
     ) -> dict[str, Any]:
         d = _distance_scalar(achieved[3:], goal[3:]) if distance is None else distance
@@ -573,10 +595,18 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         cam = mujoco.MjvCamera()
         if camera == "top":
             cam.lookat[:] = self.data.qpos[self._obj_qpos][:3]
-            cam.distance, cam.azimuth, cam.elevation = TOP_CAMERA["distance"], TOP_CAMERA["azimuth"], TOP_CAMERA["elevation"]
+            cam.distance, cam.azimuth, cam.elevation = (
+                TOP_CAMERA["distance"],
+                TOP_CAMERA["azimuth"],
+                TOP_CAMERA["elevation"],
+            )
         elif camera == "side":
             cam.lookat[:] = SIDE_CAMERA["lookat"]
-            cam.distance, cam.azimuth, cam.elevation = SIDE_CAMERA["distance"], SIDE_CAMERA["azimuth"], SIDE_CAMERA["elevation"]
+            cam.distance, cam.azimuth, cam.elevation = (
+                SIDE_CAMERA["distance"],
+                SIDE_CAMERA["azimuth"],
+                SIDE_CAMERA["elevation"],
+            )
         else:
             raise ValueError(f"camera must be 'side' or 'top', got {camera!r}")
         self._place_ghost(visible=camera == "side")

@@ -257,10 +257,7 @@ class Sinusoid(GoalTrajectory):
         return self.offset + self.alpha * np.sin(self.omega * t.astype(np.float64) + self.phase)
 
     def __repr__(self) -> str:
-        return (
-            f"Sinusoid(alpha={self.alpha!r}, omega={self.omega!r}, "
-            f"offset={self.offset!r}, phase={self.phase!r})"
-        )
+        return f"Sinusoid(alpha={self.alpha!r}, omega={self.omega!r}, offset={self.offset!r}, phase={self.phase!r})"
 
 
 class Step(GoalTrajectory):
@@ -330,9 +327,7 @@ class SequentialGoals(GoalTrajectory):
             raise ValueError(f"hold_steps must be integers, got {hold_steps!r}")
         h = np.broadcast_to(h_arr.astype(np.int64), a.shape) if h_arr.ndim == 0 else h_arr.astype(np.int64)
         if h.shape != a.shape:
-            raise ValueError(
-                f"hold_steps must be one int or one per goal ({a.size}), got {h.size} values"
-            )
+            raise ValueError(f"hold_steps must be one int or one per goal ({a.size}), got {h.size} values")
         if np.any(h < 1):
             raise ValueError("hold_steps must all be >= 1")
         self.angles: FloatArray = a.copy()

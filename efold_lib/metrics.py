@@ -133,8 +133,9 @@ def wrapped_mse(angle: ArrayLike, goal: ArrayLike) -> FloatArray:
     return np.mean(e * e, axis=-1)
 
 
-def motion_error_split(angle: ArrayLike, reference: ArrayLike, dt: float = DT,
-                       speed_threshold: float = 0.2) -> dict[str, float]:
+def motion_error_split(
+    angle: ArrayLike, reference: ArrayLike, dt: float = DT, speed_threshold: float = 0.2
+) -> dict[str, float]:
     """Where a session's squared tracking error comes from: the steps where ``reference`` moves or holds still.
 
     ``reference`` is the angle tracked (rad; the operator's true angle or the goal), ``angle`` the block's; a step
@@ -153,9 +154,13 @@ def motion_error_split(angle: ArrayLike, reference: ArrayLike, dt: float = DT,
     moving = np.abs(np.gradient(np.unwrap(r))) / dt > speed_threshold
     total = float(e2.sum())
     mse = total / n
-    return {"moving_fraction": float(moving.mean()), "mse": mse, "mse_moving": float(e2[moving].sum()) / n,
-            "mse_holding": float(e2[~moving].sum()) / n,
-            "moving_share": float(e2[moving].sum()) / total if total > 0 else math.nan}
+    return {
+        "moving_fraction": float(moving.mean()),
+        "mse": mse,
+        "mse_moving": float(e2[moving].sum()) / n,
+        "mse_holding": float(e2[~moving].sum()) / n,
+        "moving_share": float(e2[moving].sum()) / total if total > 0 else math.nan,
+    }
 
 
 # --------------------------------------------------------------------------- latency
@@ -350,7 +355,7 @@ def steady_state_error_pct(
     size = float(target) - float(initial)
     if size == 0.0:
         raise ValueError("the step size target - initial must be non-zero")
-    return (np.mean(y[..., n - w:], axis=-1) - float(target)) / size * 100.0
+    return (np.mean(y[..., n - w :], axis=-1) - float(target)) / size * 100.0
 
 
 def step_metrics(
@@ -389,8 +394,9 @@ def drop_rate(dropped: ArrayLike) -> float:
 
 
 # --------------------------------------------------------------------------- uncertainty of a mean over tests
-def bootstrap_mean_ci(values: ArrayLike, level: float = 0.95, resamples: int = 10_000,
-                      seed: int = 0) -> tuple[float, float]:
+def bootstrap_mean_ci(
+    values: ArrayLike, level: float = 0.95, resamples: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
     """Percentile-bootstrap confidence interval ``(low, high)`` of the mean of ``values`` (any unit).
 
     Per-test tracking errors are skewed (a few bad sessions dominate the mean), so the interval is resampled

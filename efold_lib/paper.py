@@ -47,12 +47,20 @@ class PaperTables:
         return out
 
 
-_TABLE_II_FIELDS = {"mse": "mse", "latency_steps": "latency_steps", "saturation_pct": "sat_pct",
-                    "energy_per_100_steps": "energy"}
-_TABLE_III_FIELDS = {"tp_steps": "tp_steps", "tst_steps": "tst_steps", "overshoot_pct": "os_pct",
-                     "ess_pct": "ess_pct"}
-_TABLE_IV_FIELDS = {"mse": "mse", "saturation_pct": "sat_pct", "drop_pct": "drop_pct", "hits": "hit",
-                    "failures": "failure"}
+_TABLE_II_FIELDS = {
+    "mse": "mse",
+    "latency_steps": "latency_steps",
+    "saturation_pct": "sat_pct",
+    "energy_per_100_steps": "energy",
+}
+_TABLE_III_FIELDS = {"tp_steps": "tp_steps", "tst_steps": "tst_steps", "overshoot_pct": "os_pct", "ess_pct": "ess_pct"}
+_TABLE_IV_FIELDS = {
+    "mse": "mse",
+    "saturation_pct": "sat_pct",
+    "drop_pct": "drop_pct",
+    "hits": "hit",
+    "failures": "failure",
+}
 
 
 def load_paper_tables(path: str | os.PathLike[str] = PAPER_TABLES_JSON) -> PaperTables:
@@ -70,12 +78,18 @@ def load_paper_tables(path: str | os.PathLike[str] = PAPER_TABLES_JSON) -> Paper
         for row in data["table_II_sinusoid_200_tests"]:
             cell = (float(row["alpha"]), float(row["omega"]))
             t2.setdefault(str(row["policy"]).lower(), {})[cell] = {
-                ours: float(row[theirs]) for ours, theirs in _TABLE_II_FIELDS.items()}
-        t3 = {str(row["policy"]).lower(): {ours: float(row[theirs]) for ours, theirs in _TABLE_III_FIELDS.items()}
-              for row in data["table_III_step_200_tests"]}
-        t4 = {f"{str(row['policy']).lower()}+{str(row['sensor']).lower()}":
-              {ours: float(row[theirs]) for ours, theirs in _TABLE_IV_FIELDS.items() if theirs in row}
-              for row in data.get("table_IV_human_online_5_tests", [])}
+                ours: float(row[theirs]) for ours, theirs in _TABLE_II_FIELDS.items()
+            }
+        t3 = {
+            str(row["policy"]).lower(): {ours: float(row[theirs]) for ours, theirs in _TABLE_III_FIELDS.items()}
+            for row in data["table_III_step_200_tests"]
+        }
+        t4 = {
+            f"{str(row['policy']).lower()}+{str(row['sensor']).lower()}": {
+                ours: float(row[theirs]) for ours, theirs in _TABLE_IV_FIELDS.items() if theirs in row
+            }
+            for row in data.get("table_IV_human_online_5_tests", [])
+        }
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{p}: not the paper's tables ({type(exc).__name__}: {exc})") from None
     return PaperTables(table2=t2, table3=t3, table4=t4, source=_shown(p))

@@ -273,13 +273,21 @@ class NormalizedMLPPolicy:
             raise ValueError(f"o_mean/o_std must have shape ({OBS_DIM},), got {self.o_mean.shape}/{self.o_std.shape}")
         if self.g_mean.shape != (GOAL_DIM,) or self.g_std.shape != (GOAL_DIM,):
             raise ValueError(f"g_mean/g_std must have shape ({GOAL_DIM},), got {self.g_mean.shape}/{self.g_std.shape}")
-        if not (np.all(np.isfinite(self.o_std)) and np.all(self.o_std > 0) and np.all(np.isfinite(self.g_std)) and np.all(self.g_std > 0)):
+        if not (
+            np.all(np.isfinite(self.o_std))
+            and np.all(self.o_std > 0)
+            and np.all(np.isfinite(self.g_std))
+            and np.all(self.g_std > 0)
+        ):
             raise ValueError("normaliser std must be finite and > 0")
         unknown = [k for k in self.input_keys if k not in KEY_DIMS]
         if unknown or not self.input_keys:
             raise ValueError(f"input_keys must be a non-empty sequence of {sorted(KEY_DIMS)}, got {self.input_keys}")
         if sum(KEY_DIMS[k] for k in self.input_keys) != actor.input_dim:
-            raise ValueError(f"input_keys {self.input_keys} give {sum(KEY_DIMS[k] for k in self.input_keys)} inputs, actor takes {actor.input_dim}")
+            raise ValueError(
+                f"input_keys {self.input_keys} give {sum(KEY_DIMS[k] for k in self.input_keys)} inputs, "
+                f"actor takes {actor.input_dim}"
+            )
         if actor.action_dim != ACT_DIM:
             raise ValueError(f"actor must output {ACT_DIM} actions, got {actor.action_dim}")
         _check_backend(backend)
@@ -297,8 +305,10 @@ class NormalizedMLPPolicy:
         return self.actor.hidden
 
     def __repr__(self) -> str:
-        return (f"NormalizedMLPPolicy(name={self.name!r}, input_keys={self.input_keys}, hidden={self.hidden}, "
-                f"clip_obs={self.clip_obs}, clip_range={self.clip_range}, backend={self.backend!r})")
+        return (
+            f"NormalizedMLPPolicy(name={self.name!r}, input_keys={self.input_keys}, hidden={self.hidden}, "
+            f"clip_obs={self.clip_obs}, clip_range={self.clip_range}, backend={self.backend!r})"
+        )
 
     # -- input processing
     def preprocess(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -309,7 +319,9 @@ class NormalizedMLPPolicy:
             raise ValueError(f"observation dict lacks {exc.args[0]!r}; needs {self.input_keys}") from None
         for key, part in zip(self.input_keys, parts):
             if part.shape[-1:] != (KEY_DIMS[key],) or part.ndim > 2:
-                raise ValueError(f"obs[{key!r}] must have shape ({KEY_DIMS[key]},) or (N, {KEY_DIMS[key]}), got {part.shape}")
+                raise ValueError(
+                    f"obs[{key!r}] must have shape ({KEY_DIMS[key]},) or (N, {KEY_DIMS[key]}), got {part.shape}"
+                )
         x = np.concatenate([p.reshape(-1, p.shape[-1]) for p in parts], axis=1)
         np.clip(x, -self.clip_obs, self.clip_obs, out=x)
         x -= self._in_mean
@@ -359,8 +371,10 @@ class NormalizedMLPPolicy:
         key = tuple((p.data_ptr(), p._version) for p in params)
         if key != self._np_cache_key:
             self._np_layers = [
-                (np.ascontiguousarray(layer.weight.detach().cpu().numpy().T, dtype=np.float64),
-                 layer.bias.detach().cpu().numpy().astype(np.float64))
+                (
+                    np.ascontiguousarray(layer.weight.detach().cpu().numpy().T, dtype=np.float64),
+                    layer.bias.detach().cpu().numpy().astype(np.float64),
+                )
                 for layer in self.actor.layers()
             ]
             self._np_cache_key = key
@@ -501,9 +515,18 @@ def average_policies(policies: Sequence[NormalizedMLPPolicy], name: str | None =
     sums[f"{first}.bias"] = sums[f"{first}.bias"] + w_raw @ ref._in_mean
     actor = MLPActor(ref.actor.input_dim, ref.actor.action_dim, ref.hidden)
     actor.load_state_dict({k: torch.from_numpy(v.astype(np.float32)) for k, v in sums.items()}, strict=True)
-    return NormalizedMLPPolicy(actor, ref.o_mean, ref.o_std, ref.g_mean, ref.g_std, clip_obs=ref.clip_obs,
-                               clip_range=ref.clip_range, input_keys=ref.input_keys, backend=ref.backend,
-                               name=name or f"average of {len(policies)}")
+    return NormalizedMLPPolicy(
+        actor,
+        ref.o_mean,
+        ref.o_std,
+        ref.g_mean,
+        ref.g_std,
+        clip_obs=ref.clip_obs,
+        clip_range=ref.clip_range,
+        input_keys=ref.input_keys,
+        backend=ref.backend,
+        name=name or f"average of {len(policies)}",
+    )
 
 
 def save_policy_files(
@@ -552,7 +575,9 @@ def save_policy_files(
     return sidecar
 
 
-def save_policy(policy: NormalizedMLPPolicy, directory: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:
+def save_policy(
+    policy: NormalizedMLPPolicy, directory: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None
+) -> Path:
     """Save ``policy`` as ``<directory>/policy.safetensors`` + ``<directory>/policy.json``.
 
     Both files are written atomically (temp file + ``os.replace``); the sidecar records the
@@ -577,7 +602,9 @@ def _read_sidecar(path: Path) -> dict[str, Any]:
         raise PolicyLoadError(f"policy sidecar {path} must hold a JSON object")
     version = sidecar.get("format_version")
     if not isinstance(version, int) or version < 1 or version > FORMAT_VERSION:
-        raise PolicyLoadError(f"policy sidecar {path}: unsupported format_version {version!r} (this library reads 1..{FORMAT_VERSION})")
+        raise PolicyLoadError(
+            f"policy sidecar {path}: unsupported format_version {version!r} (this library reads 1..{FORMAT_VERSION})"
+        )
     if not isinstance(sidecar.get("sha256"), str):
         raise PolicyLoadError(f"policy sidecar {path} has no 'sha256' of its safetensors file")
     return sidecar
@@ -612,7 +639,7 @@ def load_policy_files(
 
     try:
         tensors = st_load(blob)
-    except Exception as exc:  # safetensors raises its own error types
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types
         raise PolicyLoadError(f"{st_path} is not a valid safetensors file: {exc}") from None
     arch = sidecar.get("architecture") or {}
     norm = sidecar.get("normalizer") or {}
@@ -623,12 +650,14 @@ def load_policy_files(
         input_keys = tuple(arch.get("input_keys", DEFAULT_INPUT_KEYS))
         input_dim = sum(KEY_DIMS[k] for k in input_keys)
         actor = MLPActor(input_dim, int(arch.get("act_dim", ACT_DIM)), hidden)
-        actor_sd = {k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")}
+        actor_sd = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
         actor.load_state_dict(actor_sd, strict=True)
         policy = NormalizedMLPPolicy(
             actor,
-            tensors["o_mean"].numpy(), tensors["o_std"].numpy(),
-            tensors["g_mean"].numpy(), tensors["g_std"].numpy(),
+            tensors["o_mean"].numpy(),
+            tensors["o_std"].numpy(),
+            tensors["g_mean"].numpy(),
+            tensors["g_std"].numpy(),
             clip_obs=_none_to_inf(norm.get("clip_obs", 200.0)),
             clip_range=_none_to_inf(norm.get("clip_range", 5.0)),
             input_keys=input_keys,
@@ -652,7 +681,9 @@ def load_policy_dir(directory: str | os.PathLike[str], backend: str = "auto") ->
 # --------------------------------------------------------------------------- legacy .pt (weights-only)
 
 
-def load_legacy_checkpoint(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
+def load_legacy_checkpoint(
+    path: str | os.PathLike[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
     """Read a legacy ``(o_mean, o_std, g_mean, g_std, actor_state_dict)`` torch file safely.
 
     Uses ``torch.load(weights_only=True)`` with only :data:`LEGACY_NUMPY_GLOBALS` allowed,
@@ -664,10 +695,15 @@ def load_legacy_checkpoint(path: str | os.PathLike[str]) -> tuple[np.ndarray, np
     try:
         with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
             obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # UnpicklingError, RuntimeError, EOFError, ...
+    except Exception as exc:  # noqa: BLE001 - UnpicklingError, RuntimeError, EOFError, ...
         msg = str(exc).strip().splitlines()
-        detail = next((line.strip() for line in msg if "Unsupported global" in line or "WeightsUnpickler" in line), msg[0] if msg else repr(exc))
-        raise PolicyLoadError(f"refused to load {path} (weights-only load failed; nothing was executed): {detail}") from None
+        detail = next(
+            (line.strip() for line in msg if "Unsupported global" in line or "WeightsUnpickler" in line),
+            msg[0] if msg else repr(exc),
+        )
+        raise PolicyLoadError(
+            f"refused to load {path} (weights-only load failed; nothing was executed): {detail}"
+        ) from None
     if not (isinstance(obj, (tuple, list)) and len(obj) == 5 and isinstance(obj[4], Mapping)):
         raise PolicyLoadError(f"{path} is not a legacy (o_mean, o_std, g_mean, g_std, actor_state_dict) tuple")
     try:
@@ -695,7 +731,9 @@ def _hidden_from_state_dict(state: Mapping[str, torch.Tensor], where: str) -> tu
     return input_dim, action_dim, hidden
 
 
-def policy_from_legacy_checkpoint(path: str | os.PathLike[str], backend: str = "auto", name: str | None = None) -> NormalizedMLPPolicy:
+def policy_from_legacy_checkpoint(
+    path: str | os.PathLike[str], backend: str = "auto", name: str | None = None
+) -> NormalizedMLPPolicy:
     """Build a :class:`NormalizedMLPPolicy` from a legacy tuple ``.pt`` (weights-only load)."""
     _check_backend(backend)
     o_mean, o_std, g_mean, g_std, state = load_legacy_checkpoint(path)
@@ -703,10 +741,23 @@ def policy_from_legacy_checkpoint(path: str | os.PathLike[str], backend: str = "
     try:
         actor = MLPActor(input_dim, action_dim, hidden)
         actor.load_state_dict({k: v.to(torch.float32) for k, v in state.items()}, strict=True)
-        return NormalizedMLPPolicy(actor, o_mean, o_std, g_mean, g_std, 200.0, 5.0, DEFAULT_INPUT_KEYS,
-                                   backend=backend, name=name or Path(path).stem, metadata={"source_file": str(path)})
+        return NormalizedMLPPolicy(
+            actor,
+            o_mean,
+            o_std,
+            g_mean,
+            g_std,
+            200.0,
+            5.0,
+            DEFAULT_INPUT_KEYS,
+            backend=backend,
+            name=name or Path(path).stem,
+            metadata={"source_file": str(path)},
+        )
     except (RuntimeError, ValueError) as exc:
-        raise PolicyLoadError(f"{path}: weights do not form a {OBS_DIM}+{GOAL_DIM} -> {ACT_DIM} MLP policy: {exc}") from None
+        raise PolicyLoadError(
+            f"{path}: weights do not form a {OBS_DIM}+{GOAL_DIM} -> {ACT_DIM} MLP policy: {exc}"
+        ) from None
 
 
 # --------------------------------------------------------------------------- Stable-Baselines3 zips (no unpickling)
@@ -742,19 +793,40 @@ def policy_from_sb3_actor_state_dict(
         elif key.startswith("actor.") and not key.startswith("actor_target."):
             raise PolicyLoadError(f"SB3 actor has parameters outside actor.mu ({key}); export it with efold's exporter")
     indices = sorted(mu)
-    if not indices or indices != list(range(0, 2 * len(indices), 2)) or any(set(v) != {"weight", "bias"} for v in mu.values()):
-        raise PolicyLoadError(f"SB3 state dict lacks a Linear/ReLU actor.mu layout (found indices {indices}); export it with efold's exporter")
+    if (
+        not indices
+        or indices != list(range(0, 2 * len(indices), 2))
+        or any(set(v) != {"weight", "bias"} for v in mu.values())
+    ):
+        raise PolicyLoadError(
+            f"SB3 state dict lacks a Linear/ReLU actor.mu layout (found indices {indices}); "
+            "export it with efold's exporter"
+        )
     weights = [mu[i]["weight"] for i in indices]
     input_dim, action_dim = int(weights[0].shape[1]), int(weights[-1].shape[0])
     hidden = [int(w.shape[0]) for w in weights[:-1]]
     actor = MLPActor(input_dim, action_dim, hidden)
     try:
-        actor.load_state_dict({f"{n}.{p}": mu[i][p].to(torch.float32) for n, i in zip(actor.layer_names, indices) for p in ("weight", "bias")}, strict=True)
+        actor.load_state_dict(
+            {
+                f"{n}.{p}": mu[i][p].to(torch.float32)
+                for n, i in zip(actor.layer_names, indices)
+                for p in ("weight", "bias")
+            },
+            strict=True,
+        )
         return NormalizedMLPPolicy(
             actor,
-            np.zeros(OBS_DIM) if o_mean is None else o_mean, np.ones(OBS_DIM) if o_std is None else o_std,
-            np.zeros(GOAL_DIM) if g_mean is None else g_mean, np.ones(GOAL_DIM) if g_std is None else g_std,
-            clip_obs, clip_range, input_keys, backend=backend, name=name, metadata=metadata,
+            np.zeros(OBS_DIM) if o_mean is None else o_mean,
+            np.ones(OBS_DIM) if o_std is None else o_std,
+            np.zeros(GOAL_DIM) if g_mean is None else g_mean,
+            np.ones(GOAL_DIM) if g_std is None else g_std,
+            clip_obs,
+            clip_range,
+            input_keys,
+            backend=backend,
+            name=name,
+            metadata=metadata,
         )
     except (RuntimeError, ValueError) as exc:
         raise PolicyLoadError(f"SB3 actor does not fit the task ({exc}); export it with efold's exporter") from None
@@ -769,7 +841,9 @@ def _sb3_dict_keys(data: Mapping[str, Any], where: str) -> list[str]:
     found = re.findall(r"'(\w+)': Box\(.*?\((\d+),\), \w+\)", spaces)
     keys = [k for k, _ in found]
     if not found or any(k not in KEY_DIMS or int(n) != KEY_DIMS[k] for k, n in found):
-        raise PolicyLoadError(f"{where}: SB3 observation space {spaces!r} is not the block task's; export it with efold's exporter")
+        raise PolicyLoadError(
+            f"{where}: SB3 observation space {spaces!r} is not the block task's; export it with efold's exporter"
+        )
     return keys
 
 
@@ -807,11 +881,18 @@ def load_sb3_zip(path: str | os.PathLike[str], backend: str = "auto") -> Normali
         raise PolicyLoadError(f"{path}: SB3 action space is not [-1, 1]; export it with efold's exporter")
     try:
         state = torch.load(io.BytesIO(policy_bytes), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise PolicyLoadError(f"refused to load policy.pth in {path} (weights-only load failed): {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    except Exception as exc:  # noqa: BLE001 - any failure of the weights-only load is a refusal
+        raise PolicyLoadError(
+            f"refused to load policy.pth in {path} (weights-only load failed): "
+            f"{str(exc).splitlines()[0] if str(exc) else exc!r}"
+        ) from None
     if not isinstance(state, Mapping):
         raise PolicyLoadError(f"{path}: policy.pth is not a state dict")
-    meta = {"source_file": str(path), "source_format": "sb3-zip", "normalization": "none (VecNormalize statistics are not stored in SB3 zips)"}
+    meta = {
+        "source_file": str(path),
+        "source_format": "sb3-zip",
+        "normalization": "none (VecNormalize statistics are not stored in SB3 zips)",
+    }
     return policy_from_sb3_actor_state_dict(state, input_keys, backend=backend, name=path.stem, metadata=meta)
 
 
@@ -824,8 +905,11 @@ def available_policies() -> list[str]:
     if AUTHORS_SAFETENSORS.is_file() or AUTHORS_PT.is_file():
         names.insert(0, AUTHORS_NAME)
     if POLICIES_DIR.is_dir():
-        names += sorted(d.name for d in POLICIES_DIR.iterdir()
-                        if d.is_dir() and (d / SIDECAR_NAME).is_file() and d.name not in BUILTIN_NAMES)
+        names += sorted(
+            d.name
+            for d in POLICIES_DIR.iterdir()
+            if d.is_dir() and (d / SIDECAR_NAME).is_file() and d.name not in BUILTIN_NAMES
+        )
     return names
 
 
@@ -882,10 +966,16 @@ def load_policy(name_or_path: str | os.PathLike[str], **kw: Any) -> Policy:
             return RandomPolicy(seed)
         if name in (AUTHORS_NAME, "authors"):
             return _load_authors(backend)
-        if re.fullmatch(r"[\w.-]+", name) and not name.startswith(".") and (POLICIES_DIR / name / SIDECAR_NAME).is_file():
+        if (
+            re.fullmatch(r"[\w.-]+", name)
+            and not name.startswith(".")
+            and (POLICIES_DIR / name / SIDECAR_NAME).is_file()
+        ):
             return load_policy_dir(POLICIES_DIR / name, backend=backend)
     path = Path(name_or_path).expanduser()
     if path.exists():
         return _load_path(path, backend)
-    raise PolicyLoadError(f"unknown policy {str(name_or_path)!r}: not a known name or an existing path; "
-                          f"available: {', '.join(available_policies())}")
+    raise PolicyLoadError(
+        f"unknown policy {str(name_or_path)!r}: not a known name or an existing path; "
+        f"available: {', '.join(available_policies())}"
+    )

@@ -60,12 +60,20 @@ def test_soak_60_seconds_real_time_memory_bounded():
 
 def test_cli_bench_only_and_soak_fast(tmp_path):
     out = tmp_path / "b.json"
-    r = subprocess.run([sys.executable, "-m", "efold_lib", "bench", "--quick", "--only", "physics", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "efold_lib", "bench", "--quick", "--only", "physics", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["results"]["physics"]["steps_per_s"] > 0
-    r = subprocess.run([sys.executable, "-m", "efold_lib", "soak", "--seconds", "2", "--fast", "--sample", "1"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "efold_lib", "soak", "--seconds", "2", "--fast", "--sample", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     line = json.loads(r.stdout.strip().splitlines()[-1])
     assert line["steps"] == 50 and line["dropped"] is False

@@ -169,7 +169,7 @@ def test_mid_episode_goal_change_reflected_in_observation_and_reward():
     obs = env.set_goal(angle + 2.0)
     assert quat_yaw(obs["desired_goal"][3:]) == pytest.approx(float(wrap_angle(angle + 2.0)))
     np.testing.assert_allclose(obs["desired_goal"][:3], env.goal[:3])
-    nxt, r, _, _, info = env.step(np.zeros(20))
+    _, r, _, _, info = env.step(np.zeros(20))
     assert info["step_goal_angle"] == pytest.approx(angle + 2.0)
     assert info["z_error"] == pytest.approx(-2.0, abs=0.05)
     assert info["rotation_error"] > before + 1.5
@@ -206,8 +206,10 @@ def test_no_drop_in_a_calm_episode():
     assert not info["dropped"]
 
 
-@pytest.mark.parametrize("bad", [np.full(20, np.nan), np.r_[np.zeros(19), np.inf], np.zeros(19), np.zeros((2, 20)),
-                                 "left", None, [None] * 20])
+@pytest.mark.parametrize(
+    "bad",
+    [np.full(20, np.nan), np.r_[np.zeros(19), np.inf], np.zeros(19), np.zeros((2, 20)), "left", None, [None] * 20],
+)
 def test_bad_actions_are_refused_before_mujoco(bad):
     env = make_env("sparse")
     env.reset(seed=7)
@@ -294,7 +296,7 @@ def test_render_side_and_top_views():
     env.reset(seed=0)
     try:
         side = env.render()
-    except Exception as exc:  # no OpenGL here: the test command sets MUJOCO_GL=egl
+    except Exception as exc:  # noqa: BLE001 - no OpenGL here: the test command sets MUJOCO_GL=egl
         pytest.skip(f"off-screen rendering unavailable: {exc}")
     top = env.render(camera="top")
     assert side.shape == (64, 96, 3) and top.shape == (64, 96, 3)
@@ -339,8 +341,9 @@ def test_drop_fails_scores_a_block_off_the_palm_as_a_failure_for_every_goal(rewa
     assert env.compute_reward(on_palm, g) == pytest.approx(best)
     assert env.compute_reward(on_floor, g) == pytest.approx(worst)
     batch = env.compute_reward(np.stack([on_palm, on_floor, on_floor]), np.stack([g, g, _pose(-2.0)]))
-    np.testing.assert_array_equal(batch, [env.compute_reward(a, d) for a, d in zip([on_palm, on_floor, on_floor],
-                                                                                   [g, g, _pose(-2.0)])])
+    np.testing.assert_array_equal(
+        batch, [env.compute_reward(a, d) for a, d in zip([on_palm, on_floor, on_floor], [g, g, _pose(-2.0)])]
+    )
     np.testing.assert_allclose(batch, [best, worst, worst])
     upstream = make_env(reward, max_steps=20, dense_scale=0.5)  # the default: upstream's rule, rotation only
     assert upstream.compute_reward(on_floor, g) == pytest.approx(best)
@@ -393,7 +396,7 @@ def test_render_without_antialiasing_gives_a_similar_frame():
     env.reset(seed=0)
     try:
         smooth = env.render(camera="top")
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - no OpenGL here
         pytest.skip(f"off-screen rendering unavailable: {exc}")
     fast = env.render(camera="top", antialias=False)
     assert fast.shape == smooth.shape

@@ -124,7 +124,7 @@ def test_every_render_mode_in_metadata_renders(mode: str) -> None:
     env.reset(seed=0)
     try:
         frame = env.render()
-    except Exception as exc:  # no OpenGL context: the test command sets MUJOCO_GL=egl
+    except Exception as exc:  # noqa: BLE001 - no OpenGL context: the test command sets MUJOCO_GL=egl
         pytest.skip(f"off-screen rendering unavailable: {exc}")
     assert env.render_mode == mode
     assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.shape == (32, 48, 3)
@@ -156,7 +156,12 @@ def test_a_pickled_env_keeps_its_arguments() -> None:
     env = make_env("sparse", max_steps=12, drop_fails=True, sparse_threshold=0.07, dense_scale=0.5)
     clone = pickle.loads(pickle.dumps(env))
     assert (clone.reward, clone.max_steps, clone.drop_fails, clone.sparse_threshold, clone.dense_scale) == (
-        "sparse", 12, True, 0.07, 0.5)
+        "sparse",
+        12,
+        True,
+        0.07,
+        0.5,
+    )
 
 
 # --------------------------------------------------------------------------- batched goal-env functions
@@ -175,9 +180,15 @@ def _batch(env: gym.Env, n: int = 16, seed: int = 0) -> tuple[np.ndarray, np.nda
     return ag, dg
 
 
-@pytest.mark.parametrize("which, kwargs", [("ours", {"reward": "sparse"}), ("ours", {"reward": "dense"}),
-                                           ("ours", {"reward": "sparse", "drop_fails": True}),
-                                           ("upstream", {})])
+@pytest.mark.parametrize(
+    "which, kwargs",
+    [
+        ("ours", {"reward": "sparse"}),
+        ("ours", {"reward": "dense"}),
+        ("ours", {"reward": "sparse", "drop_fails": True}),
+        ("upstream", {}),
+    ],
+)
 def test_batched_compute_reward_equals_one_call_per_sample(which: str, kwargs: dict) -> None:
     env = _ours(**kwargs) if which == "ours" else _upstream()
     ag, dg = _batch(env)
@@ -200,8 +211,16 @@ def test_our_sparse_rewards_agree_with_upstreams_on_the_same_goals() -> None:
 def test_batched_compute_terminated_gives_one_value_per_sample() -> None:
     env = _ours()
     ag, dg = _batch(env, n=6)
-    infos = np.array([{"dropped": False, "diverged": False}, {"dropped": True, "diverged": False},
-                      {"dropped": False, "diverged": True}, {}, {"dropped": True}, {"diverged": False}])
+    infos = np.array(
+        [
+            {"dropped": False, "diverged": False},
+            {"dropped": True, "diverged": False},
+            {"dropped": False, "diverged": True},
+            {},
+            {"dropped": True},
+            {"diverged": False},
+        ]
+    )
     batched = env.compute_terminated(ag, dg, infos)
     single = [env.compute_terminated(a, d, i) for a, d, i in zip(ag, dg, infos)]
     assert single == [False, True, True, False, True, False]
@@ -241,5 +260,6 @@ def test_float32_block_heights_score_the_same_batched_and_per_sample() -> None:
     assert single == [-1.0, 0.0, -1.0]
     np.testing.assert_array_equal(env.compute_reward(ag, dg, np.array([{}] * 3)), single)
     dense = make_env("dense", drop_fails=True, drop_height=env.drop_height)
-    np.testing.assert_array_equal(dense.compute_reward(ag, dg, None), [dense.compute_reward(a, d, {}) for a, d in
-                                                                        zip(ag, dg)])
+    np.testing.assert_array_equal(
+        dense.compute_reward(ag, dg, None), [dense.compute_reward(a, d, {}) for a, d in zip(ag, dg)]
+    )

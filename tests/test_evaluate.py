@@ -111,7 +111,9 @@ def test_unpicklable_policy_and_bad_arguments_are_refused() -> None:
         act = staticmethod(lambda obs: np.zeros(20))
 
     with pytest.raises(ValueError, match="name or path"):
-        ev.run_trials(Local(), "step", [{"seed": 0, "steps": 5, "onset": 1, "target": 1.0}] * 2, workers=2, progress=False)
+        ev.run_trials(
+            Local(), "step", [{"seed": 0, "steps": 5, "onset": 1, "target": 1.0}] * 2, workers=2, progress=False
+        )
     with pytest.raises(ValueError):
         ev.run_trials("zero", "nope", [{}], progress=False)
     with pytest.raises(ValueError):
@@ -132,13 +134,22 @@ def test_old_result_objects_still_work(authors) -> None:
 # --------------------------------------------------------------------------- tables
 def fake_results() -> dict:
     stat = {"mean": 0.02, "std": 0.001, "n": 3}
-    cond = [{"alpha": a, "omega": w, "trials": 3, "drops": 0, **{k: stat for k in ev.TRACKING_KEYS}}
-            for a, w in ev.SINUSOID_CONDITIONS]
+    cond = [
+        {"alpha": a, "omega": w, "trials": 3, "drops": 0, **{k: stat for k in ev.TRACKING_KEYS}}
+        for a, w in ev.SINUSOID_CONDITIONS
+    ]
     step = {"trials": 3, "drops": 1, "settled_fraction": 2 / 3, **{k: stat for k in ev.STEP_KEYS}}
     succ = {"trials": 3, "success_rate_0.1": 0.5, "success_rate_0.05": 0.25, "drops": 0}
-    return {"policy": "mine", "trials": {"sinusoid": 3}, "paper_trials": ev.DEFAULT_TRIALS, "seed": 1, "workers": 1,
-            "machine": {"cpu_count": 2, "platform": "test", "utc": "now"}, "wall_s": 1.0,
-            "protocols": {"sinusoid": {"conditions": cond}, "step": step, "validation": succ, "standard": succ}}
+    return {
+        "policy": "mine",
+        "trials": {"sinusoid": 3},
+        "paper_trials": ev.DEFAULT_TRIALS,
+        "seed": 1,
+        "workers": 1,
+        "machine": {"cpu_count": 2, "platform": "test", "utc": "now"},
+        "wall_s": 1.0,
+        "protocols": {"sinusoid": {"conditions": cond}, "step": step, "validation": succ, "standard": succ},
+    }
 
 
 def test_tables_put_the_paper_rows_in_as_printed(tmp_path: Path) -> None:
@@ -168,12 +179,20 @@ def test_tables_put_the_paper_rows_in_as_printed(tmp_path: Path) -> None:
         for w in want:
             g = got_by_cell[(w["alpha"], w["omega"])]
             assert (g["mse"], g["latency_steps"], g["saturation_pct"], g["energy_per_100_steps"]) == (
-                w["mse"], w["latency_steps"], w["sat_pct"], w["energy"])
+                w["mse"],
+                w["latency_steps"],
+                w["sat_pct"],
+                w["energy"],
+            )
     step = {r["source"]: r for r in rows["table3"] if r["paper"]}
     for w in printed["table_III_step_200_tests"]:
         g = step[f"paper ({w['policy'].lower()})"]
         assert (g["tp_steps"], g["tst_steps"], g["overshoot_pct"], g["ess_pct"]) == (
-            w["tp_steps"], w["tst_steps"], w["os_pct"], w["ess_pct"])
+            w["tp_steps"],
+            w["tst_steps"],
+            w["os_pct"],
+            w["ess_pct"],
+        )
 
 
 def test_tables_without_the_paper_file_omit_its_rows_and_say_why(tmp_path: Path) -> None:
@@ -188,23 +207,31 @@ def test_tables_without_the_paper_file_omit_its_rows_and_say_why(tmp_path: Path)
     assert "not in this checkout" in rows["paper_note"]
     bad = tmp_path / "bad-paper.json"
     bad.write_text('{"table_II_sinusoid_200_tests": [{"policy": "Dense"}]}')
-    with pytest.raises(ValueError, match="bad-paper.json"):  # there but wrong: an error, never a silent gap
+    with pytest.raises(ValueError, match=r"bad-paper\.json"):  # there but wrong: an error, never a silent gap
         ev.write_tables(tmp_path, paper=bad)
 
 
 # --------------------------------------------------------------------------- CLI
 def test_cli_evaluate_step_json(tmp_path: Path, capsys) -> None:
     out = tmp_path / "step.json"
-    assert main(["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "1", "--json", str(out),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "1", "--json", str(out), "--no-progress"]
+        )
+        == 0
+    )
     data = json.loads(out.read_text())
     assert data["protocol"] == "step" and data["trials"] == 1 and data["trials_paper"] == 200
     assert data["machine"]["cpu_count"] >= 1
 
 
 def test_cli_evaluate_standard_to_stdout(capsys) -> None:
-    assert main(["evaluate", "--policy", AUTHORS, "--protocol", "standard", "--trials", "1", "--json", "-",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["evaluate", "--policy", AUTHORS, "--protocol", "standard", "--trials", "1", "--json", "-", "--no-progress"]
+        )
+        == 0
+    )
     data = json.loads(capsys.readouterr().out)
     assert {"trials", "success_rate_0.1", "success_rate_0.05", "drops"} <= set(data)
 
@@ -219,19 +246,37 @@ def test_rank_policies_orders_candidates_on_one_selection_set(authors, capsys) -
     assert rows[0]["success_rate_0.1"] == same["success_rate_0.1"]  # the same trials as a plain evaluate
     with pytest.raises(ValueError, match="validation or standard"):
         ev.rank_policies(["zero"], protocol="step")
-    assert main(["evaluate", "--rank", "zero", AUTHORS, "--protocol", "standard", "--trials", "2",
-                 "--no-progress"]) == 0
+    assert (
+        main(["evaluate", "--rank", "zero", AUTHORS, "--protocol", "standard", "--trials", "2", "--no-progress"]) == 0
+    )
     ranking = json.loads(capsys.readouterr().out)["ranking"]
     assert [r["policy"] for r in ranking][-1] == "zero" and ranking[0]["protocol"] == "standard"
 
 
-def _screen_row(mse=(0.02, 0.01, 0.1, 0.03), lat=(-2.0, -2.0, -4.0, -3.0), sat=(2.0, 2.0, 4.0, 3.0), drops=0,
-                tst=10.0, os_pct=1.0, ess=0.1, settled=1.0) -> dict:
+def _screen_row(
+    mse=(0.02, 0.01, 0.1, 0.03),
+    lat=(-2.0, -2.0, -4.0, -3.0),
+    sat=(2.0, 2.0, 4.0, 3.0),
+    drops=0,
+    tst=10.0,
+    os_pct=1.0,
+    ess=0.1,
+    settled=1.0,
+) -> dict:
     cells = [(0.5, 0.1), (0.5, 0.05), (1.0, 0.1), (1.0, 0.05)]
-    return {"sinusoid": [{"alpha": a, "omega": w, "mse": m, "latency_steps": L, "saturation_pct": q, "drops": 0}
-                         for (a, w), m, L, q in zip(cells, mse, lat, sat)],
-            "step": {"tst_steps": tst, "overshoot_pct": os_pct, "ess_pct": ess, "settled_fraction": settled,
-                     "drops": drops}}
+    return {
+        "sinusoid": [
+            {"alpha": a, "omega": w, "mse": m, "latency_steps": L, "saturation_pct": q, "drops": 0}
+            for (a, w), m, L, q in zip(cells, mse, lat, sat)
+        ],
+        "step": {
+            "tst_steps": tst,
+            "overshoot_pct": os_pct,
+            "ess_pct": ess,
+            "settled_fraction": settled,
+            "drops": drops,
+        },
+    }
 
 
 def test_screen_gate_names_every_missed_limit() -> None:
@@ -239,8 +284,15 @@ def test_screen_gate_names_every_missed_limit() -> None:
     ref = _screen_row(mse=(0.024, 0.011, 0.15, 0.04), lat=(-2.4, -2.4, -4.8, -4.0))
     assert ev._screen_failures(_screen_row(), ref, gate) == []
     assert ev._screen_failures(_screen_row(), None, gate) == []  # no reference: only the absolute limits
-    worse = _screen_row(mse=(0.03, 0.01, 0.1, 0.03), lat=(-2.0, -3.0, -4.0, -3.0), sat=(2.0, 2.0, 5.01, 3.0),
-                        drops=1, tst=16.0, os_pct=-2.5, ess=1.2)
+    worse = _screen_row(
+        mse=(0.03, 0.01, 0.1, 0.03),
+        lat=(-2.0, -3.0, -4.0, -3.0),
+        sat=(2.0, 2.0, 5.01, 3.0),
+        drops=1,
+        tst=16.0,
+        os_pct=-2.5,
+        ess=1.2,
+    )
     fails = ev._screen_failures(worse, ref, gate)
     assert len(fails) == 7, fails
     assert any("MSE 0.0300 >= reference 0.0240 at (0.5, 0.1)" in f for f in fails)
@@ -249,8 +301,15 @@ def test_screen_gate_names_every_missed_limit() -> None:
     assert "1 drops" in fails and "t_st 16.0 > 15 steps" in fails
     assert "|OS| 2.50 % > 2 %" in fails and "|e_ss| 1.20 % > 1 %" in fails
     assert ev._screen_failures(_screen_row(settled=0.9), ref, gate) == ["settled 90% of step trials"]
-    loose = ev.ScreenGate(beat_reference_mse=False, beat_reference_latency=False, saturation_max_pct=6.0,
-                          settle_max_steps=20.0, overshoot_max_pct=3.0, ess_max_pct=2.0, max_drops=1)
+    loose = ev.ScreenGate(
+        beat_reference_mse=False,
+        beat_reference_latency=False,
+        saturation_max_pct=6.0,
+        settle_max_steps=20.0,
+        overshoot_max_pct=3.0,
+        ess_max_pct=2.0,
+        max_drops=1,
+    )
     assert ev._screen_failures(worse, ref, loose) == []
 
 
@@ -264,25 +323,43 @@ def test_screen_policies_runs_both_protocols_on_the_screen_seeds(authors, capsys
     assert res["reference"]["step"]["overshoot_pct"] == pytest.approx(same.overshoot_pct["mean"])
     with pytest.raises(ValueError, match="no candidates"):
         ev.screen_policies([])
-    assert main(["evaluate", "--screen", "zero", "--reference", "none", "--sinusoid-trials", "1", "--step-trials",
-                 "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--screen",
+                "zero",
+                "--reference",
+                "none",
+                "--sinusoid-trials",
+                "1",
+                "--step-trials",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["reference"] is None and out["candidates"][0]["step"]["drops"] >= 0 and "machine" in out
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["evaluate", "--screen", "zero", "--trials", "3"], "--sinusoid-trials"),
-    (["evaluate", "--screen", "zero", "/no/such/policy"], "unknown policy"),
-    (["evaluate", "--screen", "zero", "--step-trials", "0"], "--step-trials"),
-    (["evaluate", "--policy", "zero", "--reference", "zero"], "--reference goes with --screen"),
-    (["evaluate", "--rank", "zero", "/no/such/policy"], "unknown policy"),
-    (["evaluate", "--rank", "zero", "--protocol", "sinusoid"], "validation or standard"),
-    (["evaluate", "--policy", AUTHORS, "--protocol", "bogus"], "unknown protocol"),
-    (["evaluate", "--policy", "/no/such/policy.pt", "--protocol", "step"], "unknown policy"),
-    (["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "0"], "--trials"),
-    (["evaluate", "--policy", "zero", "--protocol", "step", "--workers", "x"], "--workers"),
-    (["evaluate", "--policy", "zero", "--protocol", "step", "--engine", "spark"], "--engine"),
-])
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["evaluate", "--screen", "zero", "--trials", "3"], "--sinusoid-trials"),
+        (["evaluate", "--screen", "zero", "/no/such/policy"], "unknown policy"),
+        (["evaluate", "--screen", "zero", "--step-trials", "0"], "--step-trials"),
+        (["evaluate", "--policy", "zero", "--reference", "zero"], "--reference goes with --screen"),
+        (["evaluate", "--rank", "zero", "/no/such/policy"], "unknown policy"),
+        (["evaluate", "--rank", "zero", "--protocol", "sinusoid"], "validation or standard"),
+        (["evaluate", "--policy", AUTHORS, "--protocol", "bogus"], "unknown protocol"),
+        (["evaluate", "--policy", "/no/such/policy.pt", "--protocol", "step"], "unknown policy"),
+        (["evaluate", "--policy", "zero", "--protocol", "step", "--trials", "0"], "--trials"),
+        (["evaluate", "--policy", "zero", "--protocol", "step", "--workers", "x"], "--workers"),
+        (["evaluate", "--policy", "zero", "--protocol", "step", "--engine", "spark"], "--engine"),
+    ],
+)
 def test_cli_evaluate_errors_exit_2_with_one_line(argv, fragment, capsys) -> None:
     assert main(argv) == 2
     assert fragment in one_error_line(capsys.readouterr().err)
@@ -302,13 +379,16 @@ def test_cli_track(tmp_path: Path, capsys) -> None:
     assert data["initial_angle"] == 0.1
 
 
-@pytest.mark.parametrize("content, fragment", [
-    ("goal\n0.1\nabc\n", "not a number"),
-    ("goal\n0.1\nnan\n", "not finite"),
-    ("", "empty"),
-    ("goal\n", "no goal values"),
-    (b"\xff\xfe\x00bad", "UTF-8"),
-])
+@pytest.mark.parametrize(
+    "content, fragment",
+    [
+        ("goal\n0.1\nabc\n", "not a number"),
+        ("goal\n0.1\nnan\n", "not finite"),
+        ("", "empty"),
+        ("goal\n", "no goal values"),
+        (b"\xff\xfe\x00bad", "UTF-8"),
+    ],
+)
 def test_cli_track_bad_csv_exits_2_with_one_line(tmp_path: Path, content, fragment, capsys) -> None:
     path = tmp_path / "bad.csv"
     if isinstance(content, bytes):
@@ -319,13 +399,16 @@ def test_cli_track_bad_csv_exits_2_with_one_line(tmp_path: Path, content, fragme
     assert fragment in one_error_line(capsys.readouterr().err)
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["track", "/no/such/goals.csv", "--policy", "zero"], "No such file"),
-    (["track", "--policy", "zero"], "needs a goal CSV"),
-    (["track", "GOOD", "--policy", "/no/such/policy.pt"], "unknown policy"),
-    (["track", "GOOD", "--policy", "zero", "--initial-angle", "nan"], "--initial-angle"),
-    (["track", "GOOD", "--policy", "zero", "--json", "/proc/forbidden/x.json"], "cannot write"),
-])
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["track", "/no/such/goals.csv", "--policy", "zero"], "No such file"),
+        (["track", "--policy", "zero"], "needs a goal CSV"),
+        (["track", "GOOD", "--policy", "/no/such/policy.pt"], "unknown policy"),
+        (["track", "GOOD", "--policy", "zero", "--initial-angle", "nan"], "--initial-angle"),
+        (["track", "GOOD", "--policy", "zero", "--json", "/proc/forbidden/x.json"], "cannot write"),
+    ],
+)
 def test_cli_track_other_errors(tmp_path: Path, argv, fragment, capsys) -> None:
     good = save_csv(tmp_path / "g.csv", np.zeros(5))
     argv = [str(good) if a == "GOOD" else a for a in argv]

@@ -27,8 +27,13 @@ GARBAGE = [math.nan, math.inf, -math.inf, None, "abc", "1.0", 1e300, True, [0.1,
 
 
 def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "efold_lib", *args], capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+    return subprocess.run(
+        [sys.executable, "-m", "efold_lib", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
 
 
 # ---------------------------------------------------------------------------- CLI arguments
@@ -145,8 +150,18 @@ def test_imu_stream_garbage_and_out_of_order_packets():
         def close(self):
             pass
 
-    lines = ["t=0.00 angle=0.0", "t=0.04 angle=0.5", "garbage", "t=0.08 angle=nan", "t=0.12 angle=inf",
-             "t=0.02 angle=0.9", "", "t=0.20 angle=0.6", '{"t": 0.24, "angle": "x"}', "t=0.30 angle=None"]
+    lines = [
+        "t=0.00 angle=0.0",
+        "t=0.04 angle=0.5",
+        "garbage",
+        "t=0.08 angle=nan",
+        "t=0.12 angle=inf",
+        "t=0.02 angle=0.9",
+        "",
+        "t=0.20 angle=0.6",
+        '{"t": 0.24, "angle": "x"}',
+        "t=0.30 angle=None",
+    ]
     src = ImuStreamSource(Datagrams(lines), "fake")
     r = src.read(None, None)
     assert r.valid and r.angle == pytest.approx(0.6)  # the newest good line; the late 0.9 was dropped
@@ -159,9 +174,14 @@ def test_imu_stream_garbage_and_out_of_order_packets():
 def test_csv_goal_files_with_garbage_are_refused(tmp_path):
     from efold_lib import goals
 
-    cases = {"nan.csv": "step,goal_rad\n0,0.1\n1,nan\n", "inf.csv": "step,goal_rad\n0,inf\n",
-             "text.csv": "step,goal_rad\n0,left\n", "order.csv": "step,goal_rad\n0,0.1\n2,0.2\n1,0.3\n",
-             "huge.csv": "step,goal_rad\n0,1e300\n", "empty.csv": ""}
+    cases = {
+        "nan.csv": "step,goal_rad\n0,0.1\n1,nan\n",
+        "inf.csv": "step,goal_rad\n0,inf\n",
+        "text.csv": "step,goal_rad\n0,left\n",
+        "order.csv": "step,goal_rad\n0,0.1\n2,0.2\n1,0.3\n",
+        "huge.csv": "step,goal_rad\n0,1e300\n",
+        "empty.csv": "",
+    }
     for name, text in cases.items():
         p = tmp_path / name
         p.write_text(text)
@@ -177,7 +197,7 @@ def test_forced_divergence_is_detected_and_reported_not_reset():
     env.reset(seed=0)
     u = env.unwrapped
     u.data.qvel[:] = 1e12  # an absurd state
-    obs, reward, terminated, truncated, info = env.step(np.zeros(20))
+    obs, _, terminated, _, info = env.step(np.zeros(20))
     assert info["diverged"] and terminated
     assert np.all(np.isfinite(obs["observation"]))  # the observation stays inside its space
     env.close()
@@ -201,8 +221,12 @@ TINY = ["--reward", "sparse", "--cycles", "2", "--val-trials", "2", "--learning-
 
 
 def _train_cli(out: Path, epochs: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "efold_lib", "train", "--out", str(out), "--epochs", str(epochs),
-                             *TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "efold_lib", "train", "--out", str(out), "--epochs", str(epochs), *TINY],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_killed_training_run_resumes_from_the_last_good_checkpoint(tmp_path):
@@ -227,8 +251,12 @@ def test_killed_training_run_resumes_from_the_last_good_checkpoint(tmp_path):
     for name in ("checkpoint.pt", "checkpoint.prev.pt"):
         if (run / name).exists():
             read_checkpoint(run / name)  # no corrupt file: both verify
-    r = subprocess.run([sys.executable, "-m", "efold_lib", "train", "--out", str(tmp_path), "--epochs",
-                        str(epoch + 1), *TINY], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "efold_lib", "train", "--out", str(tmp_path), "--epochs", str(epoch + 1), *TINY],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-800:]
     assert f"resumed {run} at epoch {epoch}" in r.stdout
     rows = (run / "progress.csv").read_text().strip().splitlines()[1:]

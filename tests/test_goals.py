@@ -229,7 +229,7 @@ def test_csv_bad_input(tmp_path, content: str, line: int, fragment: str) -> None
 def test_csv_empty(tmp_path, content: str) -> None:
     p = tmp_path / "empty_goals.csv"
     p.write_text(content)
-    with pytest.raises(ValueError, match="empty_goals.csv"):
+    with pytest.raises(ValueError, match=r"empty_goals\.csv"):
         load_csv(p)
 
 
@@ -300,7 +300,7 @@ def test_humanlike_single_kind(kind: str) -> None:
 
 def test_humanlike_min_jerk_profile_shape() -> None:
     h = HumanLike(11, horizon=600, weights={"min_jerk": 1.0}, move_steps=(40, 40))
-    kind, s0, n = h.segments[0]
+    _, s0, n = h.segments[0]
     v = h.values(s0 + n)
     a, b = v[0], v[s0 + n - 1]
     s = np.arange(0, n + 1) / n

@@ -171,7 +171,9 @@ def test_steady_state_error_and_scaling() -> None:
 
 def test_step_metrics_are_vectorised() -> None:
     batch = np.stack([first_order(2.3), first_order(4.3)])
-    np.testing.assert_array_equal(M.settling_time(batch, ONSET), [math.ceil(2.3 * math.log(20)), math.ceil(4.3 * math.log(20))])
+    np.testing.assert_array_equal(
+        M.settling_time(batch, ONSET), [math.ceil(2.3 * math.log(20)), math.ceil(4.3 * math.log(20))]
+    )
     assert M.step_metrics(batch, ONSET)["overshoot_pct"].shape == (2,)
 
 

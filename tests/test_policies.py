@@ -27,7 +27,9 @@ from efold_lib.policies import (
 ENV_ID = "HandManipulateBlockRotateZ-v1"
 
 
-def random_obs(rng: np.random.Generator, n: int | None = None, policy: NormalizedMLPPolicy | None = None) -> dict[str, np.ndarray]:
+def random_obs(
+    rng: np.random.Generator, n: int | None = None, policy: NormalizedMLPPolicy | None = None
+) -> dict[str, np.ndarray]:
     """Observation dicts near the authors' training distribution (or standard normal)."""
     shape = () if n is None else (n,)
     o_mean, o_std = (policy.o_mean, policy.o_std) if policy is not None else (0.0, 1.0)
@@ -51,8 +53,14 @@ def small_policy() -> NormalizedMLPPolicy:
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     actor = MLPActor(68, 20, hidden=(32, 16))
-    return NormalizedMLPPolicy(actor, rng.standard_normal(61), rng.uniform(0.5, 2, 61),
-                               rng.standard_normal(7), rng.uniform(0.5, 2, 7), name="small")
+    return NormalizedMLPPolicy(
+        actor,
+        rng.standard_normal(61),
+        rng.uniform(0.5, 2, 61),
+        rng.standard_normal(7),
+        rng.uniform(0.5, 2, 7),
+        name="small",
+    )
 
 
 # ------------------------------------------------------------------ the authors' actor
@@ -127,8 +135,9 @@ def test_authors_input_processing_matches_reference(authors: NormalizedMLPPolicy
     np.testing.assert_allclose(authors.act(obs), expected, atol=1e-6, rtol=0)
 
 
-def test_authors_pt_fallback_matches_safetensors(authors: NormalizedMLPPolicy, tmp_path: pathlib.Path,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_authors_pt_fallback_matches_safetensors(
+    authors: NormalizedMLPPolicy, tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(policies, "AUTHORS_SAFETENSORS", tmp_path / "missing.safetensors")
     from_pt = load_policy("efold-authors")
     batch = random_obs(np.random.default_rng(5), 8, policy=authors)
@@ -176,8 +185,9 @@ def test_unknown_name_lists_available() -> None:
     assert {"efold-authors", "zero", "random"} <= set(available_policies())
 
 
-def test_named_policy_under_policies_dir(small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path,
-                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_named_policy_under_policies_dir(
+    small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(policies, "POLICIES_DIR", tmp_path)
     save_policy(small_policy, tmp_path / "dense", {"name": "dense", "reward": "dense"})
     assert "dense" in available_policies()
@@ -220,8 +230,16 @@ def test_round_trip_custom_layout(tmp_path: pathlib.Path) -> None:
     torch.manual_seed(1)
     actor = MLPActor(75, 20, hidden=(64,))
     keys = ("achieved_goal", "desired_goal", "observation")
-    policy = NormalizedMLPPolicy(actor, np.zeros(61), np.ones(61), np.zeros(7), np.ones(7),
-                                 clip_obs=float("inf"), clip_range=10.0, input_keys=keys)
+    policy = NormalizedMLPPolicy(
+        actor,
+        np.zeros(61),
+        np.ones(61),
+        np.zeros(7),
+        np.ones(7),
+        clip_obs=float("inf"),
+        clip_range=10.0,
+        input_keys=keys,
+    )
     loaded = load_policy_dir(save_policy(policy, tmp_path / "p", {}))
     assert loaded.input_keys == keys and loaded.clip_obs == float("inf") and loaded.hidden == (64,)
     obs = random_obs(np.random.default_rng(8), 4)
@@ -275,11 +293,23 @@ def test_truncated_legacy_pt_is_refused(tmp_path: pathlib.Path) -> None:
 
 
 def test_save_accepts_numpy_metadata(small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path) -> None:
-    meta = {"steps": np.int64(5), "success": np.float32(0.5), "curve": np.arange(3), "nan": float("nan"),
-            "path": tmp_path, "pair": (1, 2)}
+    meta = {
+        "steps": np.int64(5),
+        "success": np.float32(0.5),
+        "curve": np.arange(3),
+        "nan": float("nan"),
+        "path": tmp_path,
+        "pair": (1, 2),
+    }
     loaded = load_policy_dir(save_policy(small_policy, tmp_path / "p", meta))
-    assert loaded.metadata["metadata"] == {"steps": 5, "success": 0.5, "curve": [0, 1, 2], "nan": None,
-                                           "path": str(tmp_path), "pair": [1, 2]}
+    assert loaded.metadata["metadata"] == {
+        "steps": 5,
+        "success": 0.5,
+        "curve": [0, 1, 2],
+        "nan": None,
+        "path": str(tmp_path),
+        "pair": [1, 2],
+    }
 
 
 def test_save_rejects_non_json_metadata(small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path) -> None:
@@ -297,7 +327,7 @@ class _Evil:
     def __init__(self, sentinel: pathlib.Path) -> None:
         self.sentinel = sentinel
 
-    def __reduce__(self):  # noqa: D105
+    def __reduce__(self):
         return (pathlib.Path.touch, (self.sentinel,))
 
 
@@ -314,8 +344,17 @@ def test_malicious_pickle_is_refused(tmp_path: pathlib.Path, kind: str) -> None:
     elif kind == "plain-pickle":
         path.write_bytes(pickle.dumps(evil))
     else:  # looks like the authors' tuple, with the payload inside the state dict
-        torch.save((np.zeros(61, np.float32), np.ones(61, np.float32), np.zeros(7, np.float32),
-                    np.ones(7, np.float32), {"fc1.weight": evil}), path, _use_new_zipfile_serialization=False)
+        torch.save(
+            (
+                np.zeros(61, np.float32),
+                np.ones(61, np.float32),
+                np.zeros(7, np.float32),
+                np.ones(7, np.float32),
+                {"fc1.weight": evil},
+            ),
+            path,
+            _use_new_zipfile_serialization=False,
+        )
     assert not sentinel.exists()  # saving did not run it
     with pytest.raises(PolicyLoadError, match="refused"):
         load_policy(path)
@@ -332,10 +371,14 @@ def test_malicious_sb3_zip_is_refused(tmp_path: pathlib.Path) -> None:
     buf = io.BytesIO()
     torch.save({"actor.mu.0.weight": _Evil(sentinel)}, buf)
     path = tmp_path / "evil.zip"
-    data = {"observation_space": {"spaces": "{'achieved_goal': Box(-inf, inf, (7,), float64), "
-                                            "'desired_goal': Box(-inf, inf, (7,), float64), "
-                                            "'observation': Box(-inf, inf, (61,), float64)}"},
-            "action_space": {"low": "[-1. -1.]", "high": "[1. 1.]"}}
+    data = {
+        "observation_space": {
+            "spaces": "{'achieved_goal': Box(-inf, inf, (7,), float64), "
+            "'desired_goal': Box(-inf, inf, (7,), float64), "
+            "'observation': Box(-inf, inf, (61,), float64)}"
+        },
+        "action_space": {"low": "[-1. -1.]", "high": "[1. 1.]"},
+    }
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr("data", json.dumps(data))
         zf.writestr("policy.pth", buf.getvalue())
@@ -408,8 +451,7 @@ def test_authors_actor_solves_rotate_z(authors: NormalizedMLPPolicy) -> None:
         successes.append(float(info["is_success"]))
     env.close()
     rate = float(np.mean(successes))
-    print(f"\nefold-authors success on 20 seeded {ENV_ID} episodes: {rate:.2f} "
-          f"({time.perf_counter() - start:.1f} s)")
+    print(f"\nefold-authors success on 20 seeded {ENV_ID} episodes: {rate:.2f} ({time.perf_counter() - start:.1f} s)")
     assert rate >= 0.7
 
 
@@ -453,7 +495,9 @@ def test_average_takes_the_mean_of_the_weights(small_policy: NormalizedMLPPolicy
     for key, value in avg.actor.state_dict().items():
         expected = (small_policy.actor.state_dict()[key] + other.actor.state_dict()[key]) / 2
         torch.testing.assert_close(value, expected, atol=1e-5, rtol=1e-5)
-    assert not np.allclose(avg.act(random_obs(np.random.default_rng(4), 8)), small_policy.act(random_obs(np.random.default_rng(4), 8)))
+    assert not np.allclose(
+        avg.act(random_obs(np.random.default_rng(4), 8)), small_policy.act(random_obs(np.random.default_rng(4), 8))
+    )
 
 
 def test_average_handles_each_policys_own_normaliser(small_policy: NormalizedMLPPolicy) -> None:
@@ -472,8 +516,13 @@ def test_average_handles_each_policys_own_normaliser(small_policy: NormalizedMLP
 def test_average_refuses_mismatched_policies(small_policy: NormalizedMLPPolicy) -> None:
     from efold_lib.policies import ZeroPolicy, average_policies
 
-    wider = NormalizedMLPPolicy(MLPActor(68, 20, hidden=(32, 32)), small_policy.o_mean, small_policy.o_std,
-                                small_policy.g_mean, small_policy.g_std)
+    wider = NormalizedMLPPolicy(
+        MLPActor(68, 20, hidden=(32, 32)),
+        small_policy.o_mean,
+        small_policy.o_std,
+        small_policy.g_mean,
+        small_policy.g_std,
+    )
     with pytest.raises(ValueError, match="architectures or clips differ"):
         average_policies([small_policy, wider])
     with pytest.raises(ValueError, match="at least one"):
@@ -482,8 +531,9 @@ def test_average_refuses_mismatched_policies(small_policy: NormalizedMLPPolicy) 
         average_policies([small_policy, ZeroPolicy()])
 
 
-def test_cli_average_writes_a_verified_policy(small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path, capsys) -> None:
-    import json
+def test_cli_average_writes_a_verified_policy(
+    small_policy: NormalizedMLPPolicy, tmp_path: pathlib.Path, capsys
+) -> None:
 
     from efold_lib.cli import main
 

@@ -43,8 +43,10 @@ from efold_lib.sensors import (
 
 DEG = math.pi / 180.0
 PHOTOS = REPO_DIR.parent / "shared" / "data" / "aruco-photos"
-needs_photos = pytest.mark.skipif(not PHOTOS.is_dir(), reason=f"real ArUco photos not found at {PHOTOS} "
-                                  "(a copy of shared/ beside the repository holds them)")
+needs_photos = pytest.mark.skipif(
+    not PHOTOS.is_dir(),
+    reason=f"real ArUco photos not found at {PHOTOS} (a copy of shared/ beside the repository holds them)",
+)
 
 
 def ang_err(a: float, b: float) -> float:
@@ -223,8 +225,15 @@ def test_id_filter_wrong_id_and_two_markers() -> None:
 
 def test_blank_and_bad_frames_give_invalid_readings_without_exceptions() -> None:
     ex = ArucoExtractor(0, timeout_s=0.5)
-    frames = [np.zeros((480, 640, 3), np.uint8), np.full((48, 64), 255, np.uint8), None, np.zeros(0),
-              np.zeros((4, 4, 7)), np.full((32, 32), np.nan), "not an image"]
+    frames = [
+        np.zeros((480, 640, 3), np.uint8),
+        np.full((48, 64), 255, np.uint8),
+        None,
+        np.zeros(0),
+        np.zeros((4, 4, 7)),
+        np.full((32, 32), np.nan),
+        "not an image",
+    ]
     for k, f in enumerate(frames):
         r = ex.process(f, 0.1 * k)
         assert not r.valid and r.stale and r.angle == 0.0 and "reason" in r.extra
@@ -279,8 +288,7 @@ def test_camera_is_noisier_but_imu_drifts_fig7a() -> None:
     imu = SimulatedImu(seed=0)
     imu.calibrate(2.0)
     imu_trace = record(imu, static, dt)
-    cam_trace = record(simulated_camera_sensor(seed=0, width=320, height=240, px_per_mm=1.0, noise_std=6.0),
-                       static, dt)
+    cam_trace = record(simulated_camera_sensor(seed=0, width=320, height=240, px_per_mm=1.0, noise_std=6.0), static, dt)
     first, last = imu_trace.t < 5, imu_trace.t > 55
     # IMU: smooth (tiny step-to-step noise) but the error grows; camera: no trend
     assert np.std(np.diff(imu_trace.angle)) < np.std(np.diff(cam_trace.angle))
@@ -292,8 +300,10 @@ def test_camera_is_noisier_but_imu_drifts_fig7a() -> None:
 # real photographs (OpenCV tutorial material, see shared/data/aruco-photos/NOTICE.md)
 # --------------------------------------------------------------------------- #
 @needs_photos
-@pytest.mark.parametrize("name, count", [("img_00.jpg", 17), ("img_01.jpg", 17), ("chocclusion_original.jpg", 13),
-                                         ("singlemarkersoriginal.jpg", 6)])
+@pytest.mark.parametrize(
+    "name, count",
+    [("img_00.jpg", 17), ("img_01.jpg", 17), ("chocclusion_original.jpg", 13), ("singlemarkersoriginal.jpg", 6)],
+)
 def test_real_photos_every_marker_found(name: str, count: int) -> None:
     img = cv2.imread(str(PHOTOS / name))
     assert img is not None
@@ -328,8 +338,14 @@ def test_real_board_angles_agree_up_to_perspective(name: str) -> None:
 @needs_photos
 def test_charuco_calibration_on_the_real_board_photos() -> None:
     imgs = [cv2.imread(str(PHOTOS / n)) for n in ("img_00.jpg", "img_01.jpg")]
-    flags = (cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
-             | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3)
+    flags = (
+        cv2.CALIB_FIX_PRINCIPAL_POINT
+        | cv2.CALIB_FIX_ASPECT_RATIO
+        | cv2.CALIB_ZERO_TANGENT_DIST
+        | cv2.CALIB_FIX_K1
+        | cv2.CALIB_FIX_K2
+        | cv2.CALIB_FIX_K3
+    )
     intr = calibrate_charuco(imgs, flags=flags)  # two views: focal length only
     assert intr.rms < 1.0
     assert 400 < intr.camera_matrix[0, 0] < 700  # a 640x480 webcam lens, 50-75 deg field of view
@@ -358,8 +374,19 @@ def test_parse_imu_line_formats() -> None:
     assert parse_imu_line('{"t": 3, "gz_dps": 180}') == pytest.approx((3.0, "gz", math.pi))
     assert parse_imu_line("angle=1") == (None, "angle", 1.0)
     assert parse_imu_line("# a comment") is None and parse_imu_line("  ") is None
-    for bad in ("t=1 angle=nan", "t=inf gz=0", "t=1", "t=1 angle=0 gz=0", "hello", "t=1 angle=abc", "[1, 2]",
-                '{"t": 1, "angle": null}', '{"t": 1, "angle": true}', b"\xff\xfe", "t=1 angle=" + "1" * 600):
+    for bad in (
+        "t=1 angle=nan",
+        "t=inf gz=0",
+        "t=1",
+        "t=1 angle=0 gz=0",
+        "hello",
+        "t=1 angle=abc",
+        "[1, 2]",
+        '{"t": 1, "angle": null}',
+        '{"t": 1, "angle": true}',
+        b"\xff\xfe",
+        "t=1 angle=" + "1" * 600,
+    ):
         with pytest.raises(ValueError):
             parse_imu_line(bad)
 
@@ -383,9 +410,19 @@ def test_udp_stream_good_and_malformed_packets() -> None:
     with ImuStreamSource.udp(port=0, timeout_s=0.2) as stream:
         port = stream.address[1]
         assert not stream.read().valid  # nothing yet
-        _send(port, b"t=0.00 angle=3.10", b"garbage \x00\xff", b"t=0.01 angle=nan", b"t=0.02 angle=-3.10\n"
-              b"t=0.03 angle=-3.05\n# comment\n", b'{"t": 0.04, "angle": -3.00}', b"t=0.035 angle=0",
-              b"t=0.05 gz=1 angle=2", b"x" * 2000, b"[1,2,3]", b"t=0.05 angle=inf")
+        _send(
+            port,
+            b"t=0.00 angle=3.10",
+            b"garbage \x00\xff",
+            b"t=0.01 angle=nan",
+            b"t=0.02 angle=-3.10\nt=0.03 angle=-3.05\n# comment\n",
+            b'{"t": 0.04, "angle": -3.00}',
+            b"t=0.035 angle=0",
+            b"t=0.05 gz=1 angle=2",
+            b"x" * 2000,
+            b"[1,2,3]",
+            b"t=0.05 angle=inf",
+        )
         r = _read_until(stream, 4)
         assert r.valid and r.timestamp == pytest.approx(0.04)
         assert r.angle == pytest.approx(3.10 + (2 * math.pi - 6.10))  # unwrapped across +-pi: 3.283
@@ -443,7 +480,7 @@ def test_missing_webcam_fails_fast_with_a_clear_message(monkeypatch: pytest.Monk
 
     monkeypatch.setattr(cv2, "VideoCapture", hanging_capture)
     t0 = time.monotonic()
-    with pytest.raises(DeviceError, match="no answer within 0.5 s"):
+    with pytest.raises(DeviceError, match=r"no answer within 0\.5 s"):
         WebcamSource("rtsp://192.0.2.1/stream", open_timeout_s=0.5)
     assert time.monotonic() - t0 < 1.5
 
@@ -454,7 +491,7 @@ def test_video_file_through_the_webcam_path(tmp_path: Path) -> None:
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (cam.width, cam.height))
     if not writer.isOpened():
         pytest.skip("this OpenCV build cannot write MJPG video")
-    for k in range(10):
+    for _ in range(10):
         writer.write(cam.render(0.7))
     writer.release()
     sensor = CameraSensor(WebcamSource(str(path)), ArucoExtractor(0))
@@ -514,8 +551,19 @@ def test_cli_marker_pdf_is_true_size(tmp_path: Path, capsys: pytest.CaptureFixtu
 @needs_photos
 def test_cli_aruco_angle_on_a_real_photo(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     ann = tmp_path / "annotated.png"
-    assert cli_main(["aruco-angle", str(PHOTOS / "singlemarkersoriginal.jpg"), "--dictionary", "DICT_6X6_250",
-                     "--annotate", str(ann)]) == 0
+    assert (
+        cli_main(
+            [
+                "aruco-angle",
+                str(PHOTOS / "singlemarkersoriginal.jpg"),
+                "--dictionary",
+                "DICT_6X6_250",
+                "--annotate",
+                str(ann),
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     assert [m["id"] for m in result["markers"]] == [23, 40, 62, 98, 124, 203]
     assert cv2.imread(str(ann)).shape == (480, 640, 3)
@@ -532,8 +580,9 @@ def test_cli_aruco_angle_on_a_real_photo(tmp_path: Path, capsys: pytest.CaptureF
         (["marker", "--size-mm", "0", "--out", "{tmp}/m.png"], "size-mm"),
     ],
 )
-def test_cli_user_errors_exit_2_with_one_line(argv: list[str], message: str, tmp_path: Path,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_user_errors_exit_2_with_one_line(
+    argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     (tmp_path / "text.png").write_text("not a picture")
     assert cli_main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
     err = capsys.readouterr().err

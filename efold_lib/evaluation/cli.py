@@ -53,11 +53,26 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     load_policy_arg(args.policy)  # a bad name or path fails here, before any worker starts
     progress = not args.no_progress
     if protocol == "all":
-        data = evaluate_policy(args.policy, trials=trials, seed=seed, workers=workers, engine=args.engine,
-                               ray_address=args.ray_address, progress=progress)
+        data = evaluate_policy(
+            args.policy,
+            trials=trials,
+            seed=seed,
+            workers=workers,
+            engine=args.engine,
+            ray_address=args.ray_address,
+            progress=progress,
+        )
     else:
-        data = run_protocol(args.policy, protocol, trials=trials, seed=seed, workers=workers, engine=args.engine,
-                            ray_address=args.ray_address, progress=progress)
+        data = run_protocol(
+            args.policy,
+            protocol,
+            trials=trials,
+            seed=seed,
+            workers=workers,
+            engine=args.engine,
+            ray_address=args.ray_address,
+            progress=progress,
+        )
         data["trials_paper"] = DEFAULT_TRIALS[protocol]
         data["machine"] = machine_info()
     emit_json(data, args.json)
@@ -73,8 +88,16 @@ def _cmd_rank(args: argparse.Namespace) -> int:
     workers = int_arg(args.workers, "--workers", 1)
     for spec in args.rank:
         load_policy_arg(spec)  # every candidate loads before the first trial runs
-    ranking = rank_policies(args.rank, protocol=protocol, trials=trials, seed=seed, workers=workers,
-                            engine=args.engine, ray_address=args.ray_address, progress=not args.no_progress)
+    ranking = rank_policies(
+        args.rank,
+        protocol=protocol,
+        trials=trials,
+        seed=seed,
+        workers=workers,
+        engine=args.engine,
+        ray_address=args.ray_address,
+        progress=not args.no_progress,
+    )
     emit_json({"ranking": ranking, "machine": machine_info()}, args.json)
     return 0
 
@@ -89,8 +112,15 @@ def _cmd_screen(args: argparse.Namespace) -> int:
     reference = None if args.reference in ("none", "") else (args.reference or "efold-authors")
     for spec in [*args.screen, *([reference] if reference else [])]:
         load_policy_arg(spec)
-    data = screen_policies(args.screen, reference=reference, sinusoid_trials=sin_n, step_trials=step_n, seed=seed,
-                           workers=workers, progress=not args.no_progress)
+    data = screen_policies(
+        args.screen,
+        reference=reference,
+        sinusoid_trials=sin_n,
+        step_trials=step_n,
+        seed=seed,
+        workers=workers,
+        progress=not args.no_progress,
+    )
     data["machine"] = machine_info()
     emit_json(data, args.json)
     return 0
@@ -150,18 +180,33 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     trials = int_arg(args.trials, "--trials", 1)
     seed = int_arg(args.seed, "--seed", 0)
     workers = int_arg(args.workers, "--workers", 1)
-    paths = write_results(names, out, trials=trials, seed=seed, workers=workers, engine=args.engine,
-                          ray_address=args.ray_address, progress=not args.no_progress)
+    paths = write_results(
+        names,
+        out,
+        trials=trials,
+        seed=seed,
+        workers=workers,
+        engine=args.engine,
+        ray_address=args.ray_address,
+        progress=not args.no_progress,
+    )
     for p in paths.values():
         print(p)
     return 0
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--engine", choices=list(ENGINES), default="local",
-                   help="spawned process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')")
-    p.add_argument("--ray-address", default=None,
-                   help="with --engine ray: join this cluster ('auto', 'ray://HEAD:10001'); default: local Ray")
+    p.add_argument(
+        "--engine",
+        choices=list(ENGINES),
+        default="local",
+        help="spawned process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --engine ray: join this cluster ('auto', 'ray://HEAD:10001'); default: local Ray",
+    )
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
@@ -169,23 +214,46 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="run a test protocol (sinusoid, step, validation, standard, all) -> JSON")
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--policy", help="policy name (efold-authors, dense, ...) or path")
-    who.add_argument("--rank", nargs="+", metavar="POLICY",
-                     help="rank several policies (e.g. a run's top/epoch_* folders) on one selection set of "
-                          f"validation (default) or standard trials; default seed {SELECTION_SEED}, {RANK_TRIALS} trials")
-    who.add_argument("--screen", nargs="+", metavar="POLICY",
-                     help="screen several policies against the targets' gate (sinusoid and step trials, seed "
-                          f"{SCREEN_SEED} by default, MSE and |latency| against --reference); see screen_policies")
-    p.add_argument("--reference", default=None,
-                   help="with --screen: the policy to beat (default efold-authors; 'none': no comparison)")
-    p.add_argument("--sinusoid-trials", default=str(SCREEN_SINUSOID_TRIALS),
-                   help=f"with --screen: trials per sinusoid condition (default {SCREEN_SINUSOID_TRIALS})")
-    p.add_argument("--step-trials", default=str(SCREEN_STEP_TRIALS),
-                   help=f"with --screen: step trials (default {SCREEN_STEP_TRIALS})")
-    p.add_argument("--protocol", default=None,
-                   help="sinusoid | step | validation | standard | all (default all; with --rank: validation)")
-    p.add_argument("--trials", default=None,
-                   help="trials (per sinusoid condition); default the paper's: "
-                        + ", ".join(f"{k} {n}" for k, n in DEFAULT_TRIALS.items()))
+    who.add_argument(
+        "--rank",
+        nargs="+",
+        metavar="POLICY",
+        help="rank several policies (e.g. a run's top/epoch_* folders) on one selection set of "
+        f"validation (default) or standard trials; default seed {SELECTION_SEED}, {RANK_TRIALS} trials",
+    )
+    who.add_argument(
+        "--screen",
+        nargs="+",
+        metavar="POLICY",
+        help="screen several policies against the targets' gate (sinusoid and step trials, seed "
+        f"{SCREEN_SEED} by default, MSE and |latency| against --reference); see screen_policies",
+    )
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="with --screen: the policy to beat (default efold-authors; 'none': no comparison)",
+    )
+    p.add_argument(
+        "--sinusoid-trials",
+        default=str(SCREEN_SINUSOID_TRIALS),
+        help=f"with --screen: trials per sinusoid condition (default {SCREEN_SINUSOID_TRIALS})",
+    )
+    p.add_argument(
+        "--step-trials",
+        default=str(SCREEN_STEP_TRIALS),
+        help=f"with --screen: step trials (default {SCREEN_STEP_TRIALS})",
+    )
+    p.add_argument(
+        "--protocol",
+        default=None,
+        help="sinusoid | step | validation | standard | all (default all; with --rank: validation)",
+    )
+    p.add_argument(
+        "--trials",
+        default=None,
+        help="trials (per sinusoid condition); default the paper's: "
+        + ", ".join(f"{k} {n}" for k, n in DEFAULT_TRIALS.items()),
+    )
     p.add_argument("--seed", default=None, help=f"first environment seed (default {DEFAULT_SEED})")
     p.add_argument("--workers", default="1", help="worker processes (default 1)")
     _engine_args(p)
@@ -204,9 +272,10 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--trace", action="store_true", help="include the per-step goal, angle and actions")
     t.set_defaults(func=_cmd_track)
 
-    b = sub.add_parser("tables", help="evaluate the table policies on every protocol; write data/results/*.json and tables.md")
-    b.add_argument("--policies", nargs="+", default=None,
-                   help=f"default: {' '.join(TABLE_POLICIES)} (those present)")
+    b = sub.add_parser(
+        "tables", help="evaluate the table policies on every protocol; write data/results/*.json and tables.md"
+    )
+    b.add_argument("--policies", nargs="+", default=None, help=f"default: {' '.join(TABLE_POLICIES)} (those present)")
     b.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
     b.add_argument("--trials", default=None, help="one trial count for every protocol (default: the paper's)")
     b.add_argument("--seed", default=str(DEFAULT_SEED), help=f"first environment seed (default {DEFAULT_SEED})")

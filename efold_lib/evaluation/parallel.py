@@ -58,8 +58,10 @@ def policy_payload(policy: PolicySpec) -> Payload:
         return ("spec", os.fspath(policy))
     try:
         return ("pickle", pickle.dumps(resolve_policy(policy)))
-    except Exception as exc:
-        raise ValueError(f"the policy object cannot be sent to worker processes ({exc}); pass its name or path") from None
+    except Exception as exc:  # noqa: BLE001 - pickling fails with TypeError, AttributeError, PicklingError, ...
+        raise ValueError(
+            f"the policy object cannot be sent to worker processes ({exc}); pass its name or path"
+        ) from None
 
 
 class TrialRunner:
@@ -146,8 +148,11 @@ def run_trials(
         else:
             payload = policy_payload(policy)
             tasks = [(i, kind, spec) for i, spec in enumerate(specs)]
-            done = _run_pool(payload, tasks, workers) if engine == "local" else _run_ray(payload, tasks, workers,
-                                                                                         ray_address)
+            done = (
+                _run_pool(payload, tasks, workers)
+                if engine == "local"
+                else _run_ray(payload, tasks, workers, ray_address)
+            )
             for i, res in done:
                 results[i] = res
                 bar.update(1)
@@ -162,7 +167,7 @@ def _portable(exc: BaseException) -> BaseException:
     text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
     try:
         exc = pickle.loads(pickle.dumps(exc))
-    except Exception:
+    except Exception:  # noqa: BLE001 - whatever does not survive pickling is reported as text
         exc = RuntimeError(f"a worker raised {type(exc).__name__}: {exc}")
     if hasattr(exc, "add_note"):
         exc.add_note(f"in a worker process:\n{text}")
@@ -173,7 +178,7 @@ def _pool_worker(payload: Payload, tasks: Any, results: Any) -> None:
     """A worker process: run trials from ``tasks`` until a ``None`` arrives; each result (or error) to ``results``."""
     try:
         runner = TrialRunner.from_payload(payload)
-    except BaseException as exc:
+    except BaseException as exc:  # noqa: BLE001 - sent to the parent, which raises it
         results.put(("error", _portable(exc)))
         return
     try:
@@ -183,7 +188,7 @@ def _pool_worker(payload: Payload, tasks: Any, results: Any) -> None:
                 return
             try:
                 results.put(("done", runner(task)))
-            except BaseException as exc:
+            except BaseException as exc:  # noqa: BLE001 - sent to the parent, which raises it
                 results.put(("error", _portable(exc)))
                 return
     finally:
@@ -198,8 +203,7 @@ def _run_pool(payload: Payload, tasks: Sequence[Task], processes: int) -> Iterat
         task_q.put(t)
     for _ in range(processes):
         task_q.put(None)
-    procs = [ctx.Process(target=_pool_worker, args=(payload, task_q, result_q), daemon=True)
-             for _ in range(processes)]
+    procs = [ctx.Process(target=_pool_worker, args=(payload, task_q, result_q), daemon=True) for _ in range(processes)]
     left = len(tasks)
     try:
         with _single_threaded_children():  # the children read the environment when they start
@@ -211,8 +215,9 @@ def _run_pool(payload: Payload, tasks: Sequence[Task], processes: int) -> Iterat
             except queue.Empty:
                 if not any(p.is_alive() for p in procs):
                     codes = [p.exitcode for p in procs]
-                    raise RuntimeError(f"the worker processes ended with {left} trials left (exit codes {codes})"
-                                       ) from None
+                    raise RuntimeError(
+                        f"the worker processes ended with {left} trials left (exit codes {codes})"
+                    ) from None
                 continue
             if status == "error":
                 raise value
@@ -242,8 +247,9 @@ def _run_chunk(payload: Payload, tasks: Sequence[Task]) -> list[tuple[int, dict[
         runner.close()
 
 
-def _run_ray(payload: Payload, tasks: Sequence[Task], workers: int, address: str | None
-             ) -> Iterator[tuple[int, dict[str, Any]]]:
+def _run_ray(
+    payload: Payload, tasks: Sequence[Task], workers: int, address: str | None
+) -> Iterator[tuple[int, dict[str, Any]]]:
     """Yield ``(index, result)`` of ``tasks`` run as Ray tasks of one CPU each, in chunks (4 per worker).
 
     ``address=None`` starts a local one-node Ray with ``workers`` CPUs (and shuts it down after);

@@ -58,7 +58,6 @@ from efold_lib.evaluation.trials import (
     SINUSOID_STEPS,
     SINUSOID_TRIALS,
     STANDARD_TRIALS,
-    STEP_KEYS,
     STEP_ONSET,
     STEP_STEPS,
     STEP_TARGET,
@@ -71,8 +70,16 @@ from efold_lib.evaluation.trials import (
 )
 
 __all__ = [
-    "SinusoidCondition", "SinusoidResult", "StepResult", "evaluate_policy", "run_protocol", "sinusoid_protocol",
-    "standard_protocol", "step_protocol", "track_goals", "validation_protocol",
+    "SinusoidCondition",
+    "SinusoidResult",
+    "StepResult",
+    "evaluate_policy",
+    "run_protocol",
+    "sinusoid_protocol",
+    "standard_protocol",
+    "step_protocol",
+    "track_goals",
+    "validation_protocol",
 ]
 
 
@@ -130,19 +137,33 @@ class SinusoidResult:
         raise KeyError(f"no condition alpha={alpha}, omega={omega}")
 
     def to_json(self) -> dict[str, Any]:
-        return json_safe({"protocol": "sinusoid", "policy": self.policy, "trials": self.trials, "steps": self.steps,
-                          "seed": self.seed, "workers": self.workers, "wall_s": round(self.wall_s, 2),
-                          "conditions": [asdict(c) for c in self.conditions]})
+        return json_safe(
+            {
+                "protocol": "sinusoid",
+                "policy": self.policy,
+                "trials": self.trials,
+                "steps": self.steps,
+                "seed": self.seed,
+                "workers": self.workers,
+                "wall_s": round(self.wall_s, 2),
+                "conditions": [asdict(c) for c in self.conditions],
+            }
+        )
 
 
 def _summarise_sinusoid(alpha: float, omega: float, rows: list[dict[str, Any]], steps: int) -> SinusoidCondition:
     done = [r for r in rows if not r["dropped"] and not r["diverged"] and r["steps"] == steps]
-    best = min(done, key=lambda r: (r["mse"] if r["mse"] is not None else math.inf), default=None)
+    best = min(done, key=lambda r: r["mse"] if r["mse"] is not None else math.inf, default=None)
     return SinusoidCondition(
-        alpha=float(alpha), omega=float(omega), trials=len(rows), completed=len(done),
-        drops=metrics.count_drops([r["dropped"] for r in rows]), diverged=sum(bool(r["diverged"]) for r in rows),
+        alpha=float(alpha),
+        omega=float(omega),
+        trials=len(rows),
+        completed=len(done),
+        drops=metrics.count_drops([r["dropped"] for r in rows]),
+        diverged=sum(bool(r["diverged"]) for r in rows),
         **{k: _stat(r[k] for r in done) for k in TRACKING_KEYS},
-        best_seed=None if best is None else int(best["seed"]), per_trial=rows,
+        best_seed=None if best is None else int(best["seed"]),
+        per_trial=rows,
     )
 
 
@@ -164,14 +185,31 @@ def sinusoid_protocol(
     """
     n = check_positive_int(trials, "trials")
     t0 = time.perf_counter()
-    specs = [{"alpha": float(a), "omega": float(w), "seed": int(seed) + i, "steps": int(steps)}
-             for a, w in conditions for i in range(n)]
-    rows = run_trials(policy, "sinusoid", specs, workers=workers, engine=engine, ray_address=ray_address,
-                      progress=progress,
-                      desc=f"sinusoid {policy_label(policy)}")
-    conds = [_summarise_sinusoid(a, w, rows[j * n:(j + 1) * n], int(steps)) for j, (a, w) in enumerate(conditions)]
-    return SinusoidResult(conditions=conds, trials=n, steps=int(steps), seed=int(seed), workers=int(workers),
-                          wall_s=time.perf_counter() - t0, policy=policy_label(policy))
+    specs = [
+        {"alpha": float(a), "omega": float(w), "seed": int(seed) + i, "steps": int(steps)}
+        for a, w in conditions
+        for i in range(n)
+    ]
+    rows = run_trials(
+        policy,
+        "sinusoid",
+        specs,
+        workers=workers,
+        engine=engine,
+        ray_address=ray_address,
+        progress=progress,
+        desc=f"sinusoid {policy_label(policy)}",
+    )
+    conds = [_summarise_sinusoid(a, w, rows[j * n : (j + 1) * n], int(steps)) for j, (a, w) in enumerate(conditions)]
+    return SinusoidResult(
+        conditions=conds,
+        trials=n,
+        steps=int(steps),
+        seed=int(seed),
+        workers=int(workers),
+        wall_s=time.perf_counter() - t0,
+        policy=policy_label(policy),
+    )
 
 
 # --------------------------------------------------------------------------- step protocol (Table III)
@@ -222,41 +260,86 @@ def step_protocol(
     ray_address: str | None = None,
     progress: bool = True,
 ) -> StepResult:
-    """The paper's step test: goal 0 until ``onset``, then ``target`` rad; ``trials`` seeded trials of ``steps`` steps."""
+    """The paper's step test: goal 0 until ``onset``, then ``target`` rad; ``trials`` seeded trials of ``steps``
+    steps."""
     n = check_positive_int(trials, "trials")
     t0 = time.perf_counter()
-    specs = [{"seed": int(seed) + i, "steps": int(steps), "onset": int(onset), "target": float(target)} for i in range(n)]
-    rows = run_trials(policy, "step", specs, workers=workers, engine=engine, ray_address=ray_address,
-                      progress=progress, desc=f"step {policy_label(policy)}")
+    specs = [
+        {"seed": int(seed) + i, "steps": int(steps), "onset": int(onset), "target": float(target)} for i in range(n)
+    ]
+    rows = run_trials(
+        policy,
+        "step",
+        specs,
+        workers=workers,
+        engine=engine,
+        ray_address=ray_address,
+        progress=progress,
+        desc=f"step {policy_label(policy)}",
+    )
     done = [r for r in rows if not r["dropped"] and not r["diverged"] and r["steps"] == steps]
     settled = [r for r in rows if r["settled"]]
     best = min(settled, key=lambda r: (r["tst_steps"], abs(r["overshoot_pct"])), default=None)
     return StepResult(
-        trials=n, completed=len(done), drops=metrics.count_drops([r["dropped"] for r in rows]),
+        trials=n,
+        completed=len(done),
+        drops=metrics.count_drops([r["dropped"] for r in rows]),
         diverged=sum(bool(r["diverged"]) for r in rows),
-        tp_steps=_stat(r["tp_steps"] for r in done), tst_steps=_stat(r["tst_steps"] for r in settled),
-        overshoot_pct=_stat(r["overshoot_pct"] for r in done), ess_pct=_stat(r["ess_pct"] for r in done),
-        settled_fraction=len(settled) / n, best_seed=None if best is None else int(best["seed"]),
-        steps=int(steps), onset=int(onset), target=float(target), seed=int(seed), workers=int(workers),
-        wall_s=time.perf_counter() - t0, policy=policy_label(policy), per_trial=rows,
+        tp_steps=_stat(r["tp_steps"] for r in done),
+        tst_steps=_stat(r["tst_steps"] for r in settled),
+        overshoot_pct=_stat(r["overshoot_pct"] for r in done),
+        ess_pct=_stat(r["ess_pct"] for r in done),
+        settled_fraction=len(settled) / n,
+        best_seed=None if best is None else int(best["seed"]),
+        steps=int(steps),
+        onset=int(onset),
+        target=float(target),
+        seed=int(seed),
+        workers=int(workers),
+        wall_s=time.perf_counter() - t0,
+        policy=policy_label(policy),
+        per_trial=rows,
     )
 
 
 # --------------------------------------------------------------------------- validation / standard as test runs
-def _success_json(protocol: str, n: int, errors: np.ndarray, dropped: list[bool], diverged: int, seed: int,
-                  workers: int, wall_s: float, policy: str, extra: dict[str, Any]) -> dict[str, Any]:
+def _success_json(
+    protocol: str,
+    n: int,
+    errors: np.ndarray,
+    dropped: list[bool],
+    diverged: int,
+    seed: int,
+    workers: int,
+    wall_s: float,
+    policy: str,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
     err = np.nan_to_num(errors.astype(np.float64), nan=np.inf)
-    return json_safe({
-        "protocol": protocol, "policy": policy, "trials": n, **extra,
-        **{f"success_rate_{th:g}": float(np.mean(err < th)) for th in SUCCESS_THRESHOLDS},
-        "drops": metrics.count_drops(dropped), "diverged": diverged, "seed": seed, "workers": workers,
-        "wall_s": round(wall_s, 2), "final_errors": errors.tolist(),
-    })
+    return json_safe(
+        {
+            "protocol": protocol,
+            "policy": policy,
+            "trials": n,
+            **extra,
+            **{f"success_rate_{th:g}": float(np.mean(err < th)) for th in SUCCESS_THRESHOLDS},
+            "drops": metrics.count_drops(dropped),
+            "diverged": diverged,
+            "seed": seed,
+            "workers": workers,
+            "wall_s": round(wall_s, 2),
+            "final_errors": errors.tolist(),
+        }
+    )
 
 
 def validation_protocol(
-    policy: PolicySpec, trials: int = VALIDATION_TRIALS, seed: int = DEFAULT_SEED, workers: int = 1,
-    engine: str = "local", ray_address: str | None = None,
+    policy: PolicySpec,
+    trials: int = VALIDATION_TRIALS,
+    seed: int = DEFAULT_SEED,
+    workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """:func:`sequential_validation` as a test run (JSON dict): success over all 3 x ``trials`` goals at 0.1/0.05 rad.
@@ -265,36 +348,78 @@ def validation_protocol(
     """
     n = check_positive_int(trials, "trials")
     t0 = time.perf_counter()
-    rows = run_trials(policy, "validation", [{"seed": int(seed) + i} for i in range(n)], workers=workers,
-                      engine=engine, ray_address=ray_address,
-                      progress=progress, desc=f"validation {policy_label(policy)}")
+    rows = run_trials(
+        policy,
+        "validation",
+        [{"seed": int(seed) + i} for i in range(n)],
+        workers=workers,
+        engine=engine,
+        ray_address=ray_address,
+        progress=progress,
+        desc=f"validation {policy_label(policy)}",
+    )
     errors = np.array([[np.nan if e is None else e for e in r["final_errors"]] for r in rows], dtype=np.float64)
-    return _success_json("validation", n, errors.ravel(), [r["dropped"] for r in rows],
-                         sum(r["diverged"] for r in rows), int(seed), int(workers), time.perf_counter() - t0,
-                         policy_label(policy), {"n_goals": int(errors.shape[1]), "hold_steps": 100})
+    return _success_json(
+        "validation",
+        n,
+        errors.ravel(),
+        [r["dropped"] for r in rows],
+        sum(r["diverged"] for r in rows),
+        int(seed),
+        int(workers),
+        time.perf_counter() - t0,
+        policy_label(policy),
+        {"n_goals": int(errors.shape[1]), "hold_steps": 100},
+    )
 
 
 def standard_protocol(
-    policy: PolicySpec, trials: int = STANDARD_TRIALS, seed: int = DEFAULT_SEED, workers: int = 1,
-    engine: str = "local", ray_address: str | None = None,
+    policy: PolicySpec,
+    trials: int = STANDARD_TRIALS,
+    seed: int = DEFAULT_SEED,
+    workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """:func:`standard_episodes` as a test run (JSON dict): final error under 0.1 / 0.05 rad; a drop is a failure."""
     n = check_positive_int(trials, "trials")
     t0 = time.perf_counter()
-    rows = run_trials(policy, "standard", [{"seed": int(seed) + i} for i in range(n)], workers=workers,
-                      engine=engine, ray_address=ray_address,
-                      progress=progress, desc=f"standard {policy_label(policy)}")
+    rows = run_trials(
+        policy,
+        "standard",
+        [{"seed": int(seed) + i} for i in range(n)],
+        workers=workers,
+        engine=engine,
+        ray_address=ray_address,
+        progress=progress,
+        desc=f"standard {policy_label(policy)}",
+    )
     errors = np.array([np.inf if r["dropped"] or r["final_error"] is None else r["final_error"] for r in rows])
-    res = _success_json("standard", n, errors, [r["dropped"] for r in rows], 0, int(seed), int(workers),
-                        time.perf_counter() - t0, policy_label(policy), {"steps": 100})
+    res = _success_json(
+        "standard",
+        n,
+        errors,
+        [r["dropped"] for r in rows],
+        0,
+        int(seed),
+        int(workers),
+        time.perf_counter() - t0,
+        policy_label(policy),
+        {"steps": 100},
+    )
     res["final_errors"] = [r["final_error"] for r in rows]
     return res
 
 
 def run_protocol(
-    policy: PolicySpec, protocol: str, trials: int | None = None, seed: int = DEFAULT_SEED, workers: int = 1,
-    engine: str = "local", ray_address: str | None = None,
+    policy: PolicySpec,
+    protocol: str,
+    trials: int | None = None,
+    seed: int = DEFAULT_SEED,
+    workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run one protocol (``"sinusoid"``, ``"step"``, ``"validation"``, ``"standard"``) and return its JSON dict.
@@ -304,8 +429,14 @@ def run_protocol(
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
     n = DEFAULT_TRIALS[protocol] if trials is None else trials
-    kw = {"trials": n, "seed": seed, "workers": workers, "engine": engine, "ray_address": ray_address,
-          "progress": progress}
+    kw = {
+        "trials": n,
+        "seed": seed,
+        "workers": workers,
+        "engine": engine,
+        "ray_address": ray_address,
+        "progress": progress,
+    }
     if protocol == "sinusoid":
         return sinusoid_protocol(policy, **kw).to_json()
     if protocol == "step":
@@ -313,7 +444,6 @@ def run_protocol(
     if protocol == "validation":
         return validation_protocol(policy, **kw)
     return standard_protocol(policy, **kw)
-
 
 
 def evaluate_policy(
@@ -337,17 +467,30 @@ def evaluate_policy(
         n = trials.get(p) if isinstance(trials, Mapping) else trials
         n = DEFAULT_TRIALS[p] if n is None else n
         counts[p] = int(n)
-        out[p] = run_protocol(policy, p, trials=n, seed=seed, workers=workers, engine=engine, ray_address=ray_address,
-                              progress=progress)
+        out[p] = run_protocol(
+            policy, p, trials=n, seed=seed, workers=workers, engine=engine, ray_address=ray_address, progress=progress
+        )
     paper = {p: DEFAULT_TRIALS[p] for p in protocols}
-    return json_safe({"policy": policy_label(policy), "protocols": out, "trials": counts, "paper_trials": paper,
-                      "reduced_trials": any(counts[p] < paper[p] for p in protocols), "seed": seed,
-                      "workers": workers, "machine": machine_info(),
-                      "wall_s": round(time.perf_counter() - t0, 2)})
+    return json_safe(
+        {
+            "policy": policy_label(policy),
+            "protocols": out,
+            "trials": counts,
+            "paper_trials": paper,
+            "reduced_trials": any(counts[p] < paper[p] for p in protocols),
+            "seed": seed,
+            "workers": workers,
+            "machine": machine_info(),
+            "wall_s": round(time.perf_counter() - t0, 2),
+        }
+    )
 
 
 def track_goals(
-    policy: PolicySpec, goal_values: ArrayLike, initial_angle: float | None = None, seed: int = 0,
+    policy: PolicySpec,
+    goal_values: ArrayLike,
+    initial_angle: float | None = None,
+    seed: int = 0,
     trace: bool = False,
 ) -> tuple[dict[str, Any], Rollout]:
     """Track a goal trajectory (rad, one per 0.04 s step): its metrics (JSON dict) and the rollout.
@@ -362,8 +505,13 @@ def track_goals(
     start = float(vals[0]) if initial_angle is None else float(initial_angle)
     pol = resolve_policy(policy)
     r = rollout(pol, rec, int(vals.size), seed=seed, initial_angle=start)
-    out: dict[str, Any] = {"policy": policy_label(policy), "steps": r.steps, "requested_steps": int(vals.size),
-                           "initial_angle": start, "seed": seed}
+    out: dict[str, Any] = {
+        "policy": policy_label(policy),
+        "steps": r.steps,
+        "requested_steps": int(vals.size),
+        "initial_angle": start,
+        "seed": seed,
+    }
     if r.steps >= 4:
         m = metrics.tracking_metrics(r.angle, r.goal, r.actions)
         out.update({k: finite_or_none(m[k]) for k in TRACKING_KEYS})

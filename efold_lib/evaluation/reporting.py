@@ -27,8 +27,15 @@ from efold_lib.paper import PaperTables, load_paper_tables
 from efold_lib.paths import PAPER_TABLES_JSON, RESULTS_DIR
 
 __all__ = [
-    "TABLE_POLICIES", "PaperTables", "available_table_policies", "format_tables", "load_paper_tables", "load_results",
-    "table_rows", "write_results", "write_tables",
+    "TABLE_POLICIES",
+    "PaperTables",
+    "available_table_policies",
+    "format_tables",
+    "load_paper_tables",
+    "load_results",
+    "table_rows",
+    "write_results",
+    "write_tables",
 ]
 
 TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best", "mixed")
@@ -41,10 +48,12 @@ def paper_note(paper: PaperTables) -> str:
     """The tables' sentence about their paper rows: where the numbers come from, or why there are none."""
     if paper.missing:
         return f"No paper rows: {paper.missing}."
-    return (f"Paper rows: the numbers as printed in the paper's Tables II and III (from {paper.source}"
-            "), 200 tests per policy. Its MSE column says rad; its energy is its mean energy Ē; its t_p and t_st "
-            "seem counted from the episode start (subtract 50 steps to compare with ours, counted from the onset). "
-            "L (s) of a paper row is its L in steps × 0.04 s.")
+    return (
+        f"Paper rows: the numbers as printed in the paper's Tables II and III (from {paper.source}"
+        "), 200 tests per policy. Its MSE column says rad; its energy is its mean energy Ē; its t_p and t_st "
+        "seem counted from the episode start (subtract 50 steps to compare with ours, counted from the onset). "
+        "L (s) of a paper row is its L in steps × 0.04 s."
+    )
 
 
 def available_table_policies() -> list[str]:
@@ -75,8 +84,16 @@ def write_results(
     out = Path(out_dir)
     paths: dict[str, Path] = {}
     for name in names:
-        res = evaluate_policy(name, protocols=protocols, trials=trials, seed=seed, workers=workers, engine=engine,
-                              ray_address=ray_address, progress=progress)
+        res = evaluate_policy(
+            name,
+            protocols=protocols,
+            trials=trials,
+            seed=seed,
+            workers=workers,
+            engine=engine,
+            ray_address=ray_address,
+            progress=progress,
+        )
         path = out / f"{_safe_name(name)}.json"
         write_json(res, path)
         paths[name] = path
@@ -89,8 +106,9 @@ def _safe_name(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in stem) or "policy"
 
 
-def load_results(results_dir: str | os.PathLike[str] = RESULTS_DIR,
-                 policies: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+def load_results(
+    results_dir: str | os.PathLike[str] = RESULTS_DIR, policies: Sequence[str] | None = None
+) -> dict[str, dict[str, Any]]:
     """The per-policy result JSONs in ``results_dir`` (written by :func:`write_results`), keyed by policy name.
 
     ``policies`` picks and orders them (missing ones are skipped); by default every
@@ -139,17 +157,36 @@ def table_rows(results: Mapping[str, Mapping[str, Any]], paper: PaperTables | No
         for src in PAPER_POLICIES:
             cell = paper.table2.get(src, {}).get((a, w))
             if cell is not None:
-                t2.append({"alpha": a, "omega": w, "source": _paper_label(src), "paper": True, **cell,
-                           "latency_s": cell["latency_steps"] * DT})
+                t2.append(
+                    {
+                        "alpha": a,
+                        "omega": w,
+                        "source": _paper_label(src),
+                        "paper": True,
+                        **cell,
+                        "latency_s": cell["latency_steps"] * DT,
+                    }
+                )
         for name, res in results.items():
             sin = res.get("protocols", {}).get("sinusoid")
             if not sin:
                 continue
-            c = next((c for c in sin["conditions"] if math.isclose(c["alpha"], a) and math.isclose(c["omega"], w)), None)
+            c = next(
+                (c for c in sin["conditions"] if math.isclose(c["alpha"], a) and math.isclose(c["omega"], w)), None
+            )
             if c is None:
                 continue
-            t2.append({"alpha": a, "omega": w, "source": name, "paper": False, "trials": c["trials"],
-                       "drops": c["drops"], **{k: c[k] for k in TRACKING_KEYS}})
+            t2.append(
+                {
+                    "alpha": a,
+                    "omega": w,
+                    "source": name,
+                    "paper": False,
+                    "trials": c["trials"],
+                    "drops": c["drops"],
+                    **{k: c[k] for k in TRACKING_KEYS},
+                }
+            )
     t3: list[dict[str, Any]] = []
     for src in PAPER_POLICIES:
         cell = paper.table3.get(src)
@@ -158,8 +195,16 @@ def table_rows(results: Mapping[str, Mapping[str, Any]], paper: PaperTables | No
     for name, res in results.items():
         st = res.get("protocols", {}).get("step")
         if st:
-            t3.append({"source": name, "paper": False, "trials": st["trials"], "drops": st["drops"],
-                       "settled_fraction": st["settled_fraction"], **{k: st[k] for k in STEP_KEYS}})
+            t3.append(
+                {
+                    "source": name,
+                    "paper": False,
+                    "trials": st["trials"],
+                    "drops": st["drops"],
+                    "settled_fraction": st["settled_fraction"],
+                    **{k: st[k] for k in STEP_KEYS},
+                }
+            )
     succ: list[dict[str, Any]] = []
     for name, res in results.items():
         row: dict[str, Any] = {"source": name}
@@ -175,64 +220,97 @@ def format_tables(results: Mapping[str, Mapping[str, Any]], paper: PaperTables |
     """Markdown Tables II (sinusoid) and III (step) and the success rates; the paper's rows as printed there."""
     paper = load_paper_tables() if paper is None else paper
     rows = table_rows(results, paper)
-    lines = ["## Table II: sinusoidal goal G = α·sin(ω·t), 400 steps, block from 0 rad", "",
-             "Mean ± std over the completed trials. MSE: wrapped, rad². L: latency at the goal's dominant "
-             "frequency, steps (negative = lag; × 0.04 s). Saturation: % of commands with |a| ≥ 0.99. "
-             "Energy: Σ|a| per 100 steps.", "",
-             "| α (rad) | ω (rad/step) | source | trials | MSE (rad²) | L (steps) | L (s) | saturation (%) "
-             "| energy / 100 steps | drops |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Table II: sinusoidal goal G = α·sin(ω·t), 400 steps, block from 0 rad",
+        "",
+        "Mean ± std over the completed trials. MSE: wrapped, rad². L: latency at the goal's dominant "
+        "frequency, steps (negative = lag; × 0.04 s). Saturation: % of commands with |a| ≥ 0.99. "
+        "Energy: Σ|a| per 100 steps.",
+        "",
+        "| α (rad) | ω (rad/step) | source | trials | MSE (rad²) | L (steps) | L (s) | saturation (%) "
+        "| energy / 100 steps | drops |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows["table2"]:
         if r["paper"]:
-            lines.append(f"| {r['alpha']:g} | {r['omega']:g} | {r['source']} | | {_printed(r['mse'])} | "
-                         f"{_printed(r['latency_steps'])} | {r['latency_s']:.3f} | {_printed(r['saturation_pct'])} | "
-                         f"{_printed(r['energy_per_100_steps'])} | |")
+            lines.append(
+                f"| {r['alpha']:g} | {r['omega']:g} | {r['source']} | | {_printed(r['mse'])} | "
+                f"{_printed(r['latency_steps'])} | {r['latency_s']:.3f} | {_printed(r['saturation_pct'])} | "
+                f"{_printed(r['energy_per_100_steps'])} | |"
+            )
         else:
-            lines.append(f"| {r['alpha']:g} | {r['omega']:g} | {r['source']} | {r['trials']} | {_fmt(r['mse'], 4)} | "
-                         f"{_fmt(r['latency_steps'], 2)} | {_fmt(r['latency_s'], 3)} | "
-                         f"{_fmt(r['saturation_pct'], 2)} | {_fmt(r['energy_per_100_steps'], 0)} | {r['drops']} |")
-    lines += ["", "## Table III: step goal 0 → 1 rad at step 50, 300 steps", "",
-              "t_p and t_st in steps counted from the step onset (the paper seems to count t_p from step 0). "
-              "t_st: stays within 5 % of the goal, over the settled trials. OS = (φ_peak − 1) × 100 %; "
-              "e_ss = (mean φ of the last 20 steps − 1) × 100 %.", "",
-              "| source | trials | t_p (steps) | t_st (steps) | OS (%) | e_ss (%) | settled | drops |",
-              "|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {r['alpha']:g} | {r['omega']:g} | {r['source']} | {r['trials']} | {_fmt(r['mse'], 4)} | "
+                f"{_fmt(r['latency_steps'], 2)} | {_fmt(r['latency_s'], 3)} | "
+                f"{_fmt(r['saturation_pct'], 2)} | {_fmt(r['energy_per_100_steps'], 0)} | {r['drops']} |"
+            )
+    lines += [
+        "",
+        "## Table III: step goal 0 → 1 rad at step 50, 300 steps",
+        "",
+        "t_p and t_st in steps counted from the step onset (the paper seems to count t_p from step 0). "
+        "t_st: stays within 5 % of the goal, over the settled trials. OS = (φ_peak − 1) × 100 %; "
+        "e_ss = (mean φ of the last 20 steps − 1) × 100 %.",
+        "",
+        "| source | trials | t_p (steps) | t_st (steps) | OS (%) | e_ss (%) | settled | drops |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows["table3"]:
         if r["paper"]:
-            lines.append(f"| {r['source']} | | {_printed(r['tp_steps'])} | {_printed(r['tst_steps'])} | "
-                         f"{_printed(r['overshoot_pct'])} | {_printed(r['ess_pct'])} | | |")
+            lines.append(
+                f"| {r['source']} | | {_printed(r['tp_steps'])} | {_printed(r['tst_steps'])} | "
+                f"{_printed(r['overshoot_pct'])} | {_printed(r['ess_pct'])} | | |"
+            )
         else:
-            lines.append(f"| {r['source']} | {r['trials']} | {_fmt(r['tp_steps'], 1)} | {_fmt(r['tst_steps'], 1)} | "
-                         f"{_fmt(r['overshoot_pct'], 2)} | {_fmt(r['ess_pct'], 2)} | "
-                         f"{r['settled_fraction']:.2f} | {r['drops']} |")
-    lines += ["", "## Success rates (validation: 3 sequential goals held 100 steps; standard: one goal, 100 steps)", "",
-              "| source | validation trials | @0.1 rad | @0.05 rad | drops | standard episodes | @0.1 rad | "
-              "@0.05 rad | drops |", "|---|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {r['source']} | {r['trials']} | {_fmt(r['tp_steps'], 1)} | {_fmt(r['tst_steps'], 1)} | "
+                f"{_fmt(r['overshoot_pct'], 2)} | {_fmt(r['ess_pct'], 2)} | "
+                f"{r['settled_fraction']:.2f} | {r['drops']} |"
+            )
+    lines += [
+        "",
+        "## Success rates (validation: 3 sequential goals held 100 steps; standard: one goal, 100 steps)",
+        "",
+        "| source | validation trials | @0.1 rad | @0.05 rad | drops | standard episodes | @0.1 rad | "
+        "@0.05 rad | drops |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows["success"]:
         cells = [r["source"]]
         for p in ("validation", "standard"):
             v = r.get(p)
-            cells += ([str(v["trials"]), f"{v['success_rate_0.1']:.2f}", f"{v['success_rate_0.05']:.2f}",
-                       str(v["drops"])] if v else ["n/a"] * 4)
+            cells += (
+                [str(v["trials"]), f"{v['success_rate_0.1']:.2f}", f"{v['success_rate_0.05']:.2f}", str(v["drops"])]
+                if v
+                else ["n/a"] * 4
+            )
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", rows["paper_note"], ""]
     info = []
     for name, res in results.items():
         m = res.get("machine", {})
         counts, paper_counts = res.get("trials") or {}, res.get("paper_trials") or {}
-        used = ", ".join(f"{p} {n}" + (" per condition" if p == "sinusoid" else "")
-                         + (f" (paper {paper_counts[p]})" if paper_counts.get(p) not in (None, n) else "")
-                         for p, n in counts.items())
-        info.append(f"* {name}: trials {used}{' -- reduced counts' if res.get('reduced_trials') else ''}; "
-                    f"seed {res.get('seed')}, workers {res.get('workers')}, {res.get('wall_s')} s on "
-                    f"{m.get('cpu_count')} CPUs ({m.get('platform')}), {m.get('utc')}")
+        used = ", ".join(
+            f"{p} {n}"
+            + (" per condition" if p == "sinusoid" else "")
+            + (f" (paper {paper_counts[p]})" if paper_counts.get(p) not in (None, n) else "")
+            for p, n in counts.items()
+        )
+        info.append(
+            f"* {name}: trials {used}{' -- reduced counts' if res.get('reduced_trials') else ''}; "
+            f"seed {res.get('seed')}, workers {res.get('workers')}, {res.get('wall_s')} s on "
+            f"{m.get('cpu_count')} CPUs ({m.get('platform')}), {m.get('utc')}"
+        )
     if info:
         lines += ["Measured here:", "", *info, ""]
     return "\n".join(lines)
 
 
-def write_tables(results_dir: str | os.PathLike[str] = RESULTS_DIR, policies: Sequence[str] | None = None,
-                 paper: str | os.PathLike[str] | PaperTables = PAPER_TABLES_JSON) -> Path:
+def write_tables(
+    results_dir: str | os.PathLike[str] = RESULTS_DIR,
+    policies: Sequence[str] | None = None,
+    paper: str | os.PathLike[str] | PaperTables = PAPER_TABLES_JSON,
+) -> Path:
     """Render the result JSONs in ``results_dir`` into ``tables.md`` (and ``tables.json``); returns the markdown path.
 
     ``paper``: the paper's numbers (a :class:`PaperTables`, or the JSON file to read them from; absent: no paper

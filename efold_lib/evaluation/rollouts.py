@@ -28,7 +28,6 @@ from efold_lib.goals import validation_goals
 __all__ = ["Rollout", "StandardResult", "ValidationResult", "rollout", "sequential_validation", "standard_episodes"]
 
 
-
 @dataclass
 class ValidationResult:
     """Outcome of :func:`sequential_validation`."""
@@ -150,9 +149,13 @@ def standard_episodes(
     ok = ~np.asarray(dropped, dtype=bool)
     err = np.nan_to_num(np.asarray(finals, dtype=np.float64), nan=np.inf)
     return StandardResult(
-        success=successes / n_episodes, drops=drops, n_episodes=n_episodes, env_steps=steps,
+        success=successes / n_episodes,
+        drops=drops,
+        n_episodes=n_episodes,
+        env_steps=steps,
         success_005=float(np.mean(ok & (err < 0.05))) if n_episodes else float("nan"),
-        final_errors=finals, dropped=dropped,
+        final_errors=finals,
+        dropped=dropped,
     )
 
 
@@ -227,8 +230,13 @@ def rollout(
         if own:
             env.close()
     return Rollout(
-        goal=np.asarray(rec["goal"]), angle=np.asarray(rec["angle"]),
-        rotation_error=np.asarray(rec["rotation_error"]), actions=np.asarray(rec["actions"]).reshape(-1, 20),
-        rewards=np.asarray(rec["rewards"]), dropped=bool(info.get("dropped", False)),
-        diverged=bool(info.get("diverged", False)), frames=frames, reset_angle=reset_angle,
+        goal=np.asarray(rec["goal"]),
+        angle=np.asarray(rec["angle"]),
+        rotation_error=np.asarray(rec["rotation_error"]),
+        actions=np.asarray(rec["actions"]).reshape(-1, 20),
+        rewards=np.asarray(rec["rewards"]),
+        dropped=bool(info.get("dropped", False)),
+        diverged=bool(info.get("diverged", False)),
+        frames=frames,
+        reset_angle=reset_angle,
     )

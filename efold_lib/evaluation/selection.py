@@ -22,8 +22,16 @@ from efold_lib.evaluation.parallel import check_positive_int
 from efold_lib.evaluation.protocols import run_protocol, sinusoid_protocol, step_protocol
 from efold_lib.evaluation.trials import PolicySpec, policy_label
 
-__all__ = ["RANK_PROTOCOLS", "RANK_TRIALS", "SCREEN_SEED", "SELECTION_SEED", "ScreenGate", "rank_policies",
-           "screen_failures", "screen_policies"]
+__all__ = [
+    "RANK_PROTOCOLS",
+    "RANK_TRIALS",
+    "SCREEN_SEED",
+    "SELECTION_SEED",
+    "ScreenGate",
+    "rank_policies",
+    "screen_failures",
+    "screen_policies",
+]
 
 RANK_PROTOCOLS: tuple[str, ...] = ("validation", "standard")
 """The protocols :func:`rank_policies` ranks on."""
@@ -45,8 +53,14 @@ def _trainer_metadata(policy: PolicySpec) -> dict[str, Any]:
 
 
 def rank_policies(
-    candidates: Sequence[PolicySpec], protocol: str = "validation", trials: int = RANK_TRIALS, seed: int = SELECTION_SEED,
-    workers: int = 1, engine: str = "local", ray_address: str | None = None, progress: bool = True,
+    candidates: Sequence[PolicySpec],
+    protocol: str = "validation",
+    trials: int = RANK_TRIALS,
+    seed: int = SELECTION_SEED,
+    workers: int = 1,
+    engine: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
 ) -> list[dict[str, Any]]:
     """Score every candidate on the same ``trials`` of ``protocol`` (``"validation"`` or ``"standard"``) and rank them.
 
@@ -63,12 +77,29 @@ def rank_policies(
     rows = []
     for cand in candidates:
         meta = _trainer_metadata(cand)
-        res = run_protocol(cand, protocol, trials=trials, seed=seed, workers=workers, engine=engine,
-                           ray_address=ray_address, progress=progress)
-        rows.append({"policy": policy_label(cand), "epoch": meta.get("epoch"),
-                     "training_success_01": (meta.get("validation") or {}).get("success_01"),
-                     "success_rate_0.1": res["success_rate_0.1"], "success_rate_0.05": res["success_rate_0.05"],
-                     "drops": res["drops"], "trials": res["trials"], "protocol": protocol, "seed": int(seed)})
+        res = run_protocol(
+            cand,
+            protocol,
+            trials=trials,
+            seed=seed,
+            workers=workers,
+            engine=engine,
+            ray_address=ray_address,
+            progress=progress,
+        )
+        rows.append(
+            {
+                "policy": policy_label(cand),
+                "epoch": meta.get("epoch"),
+                "training_success_01": (meta.get("validation") or {}).get("success_01"),
+                "success_rate_0.1": res["success_rate_0.1"],
+                "success_rate_0.05": res["success_rate_0.05"],
+                "drops": res["drops"],
+                "trials": res["trials"],
+                "protocol": protocol,
+                "seed": int(seed),
+            }
+        )
     rows.sort(key=lambda r: (r["success_rate_0.1"], r["success_rate_0.05"], -r["drops"]), reverse=True)
     for i, r in enumerate(rows, 1):
         r["rank"] = i
@@ -96,16 +127,31 @@ class ScreenGate:
     """Dropped blocks allowed over all screen trials (sinusoid and step)."""
 
 
-def _screen_row(policy: PolicySpec, sinusoid_trials: int, step_trials: int, seed: int, workers: int,
-                progress: bool) -> dict[str, Any]:
+def _screen_row(
+    policy: PolicySpec, sinusoid_trials: int, step_trials: int, seed: int, workers: int, progress: bool
+) -> dict[str, Any]:
     sin = sinusoid_protocol(policy, trials=sinusoid_trials, seed=seed, workers=workers, progress=progress)
     stp = step_protocol(policy, trials=step_trials, seed=seed, workers=workers, progress=progress)
     return {
         "policy": policy_label(policy),
-        "sinusoid": [{"alpha": c.alpha, "omega": c.omega, "mse": c.mse["mean"], "latency_steps": c.latency_steps["mean"],
-                      "saturation_pct": c.saturation_pct["mean"], "drops": c.drops} for c in sin.conditions],
-        "step": {"tst_steps": stp.tst_steps["mean"], "overshoot_pct": stp.overshoot_pct["mean"],
-                 "ess_pct": stp.ess_pct["mean"], "settled_fraction": stp.settled_fraction, "drops": stp.drops},
+        "sinusoid": [
+            {
+                "alpha": c.alpha,
+                "omega": c.omega,
+                "mse": c.mse["mean"],
+                "latency_steps": c.latency_steps["mean"],
+                "saturation_pct": c.saturation_pct["mean"],
+                "drops": c.drops,
+            }
+            for c in sin.conditions
+        ],
+        "step": {
+            "tst_steps": stp.tst_steps["mean"],
+            "overshoot_pct": stp.overshoot_pct["mean"],
+            "ess_pct": stp.ess_pct["mean"],
+            "settled_fraction": stp.settled_fraction,
+            "drops": stp.drops,
+        },
     }
 
 
@@ -124,8 +170,11 @@ def screen_failures(row: dict[str, Any], ref: dict[str, Any] | None, gate: Scree
             r = ref["sinusoid"][i]
             if gate.beat_reference_mse and r["mse"] is not None and not c["mse"] < r["mse"]:
                 out.append(f"MSE {c['mse']:.4f} >= reference {r['mse']:.4f} at {cell}")
-            if (gate.beat_reference_latency and r["latency_steps"] is not None
-                    and not abs(c["latency_steps"]) < abs(r["latency_steps"])):
+            if (
+                gate.beat_reference_latency
+                and r["latency_steps"] is not None
+                and not abs(c["latency_steps"]) < abs(r["latency_steps"])
+            ):
                 out.append(f"|L| {abs(c['latency_steps']):.2f} >= reference {abs(r['latency_steps']):.2f} at {cell}")
         if c["saturation_pct"] > gate.saturation_max_pct:
             out.append(f"saturation {c['saturation_pct']:.2f} % > {gate.saturation_max_pct:g} % at {cell}")
@@ -134,7 +183,10 @@ def screen_failures(row: dict[str, Any], ref: dict[str, Any] | None, gate: Scree
         out.append(f"settled {st['settled_fraction']:.0%} of step trials")
     elif st["tst_steps"] > gate.settle_max_steps:
         out.append(f"t_st {st['tst_steps']:.1f} > {gate.settle_max_steps:g} steps")
-    for name, key, limit in (("|OS|", "overshoot_pct", gate.overshoot_max_pct), ("|e_ss|", "ess_pct", gate.ess_max_pct)):
+    for name, key, limit in (
+        ("|OS|", "overshoot_pct", gate.overshoot_max_pct),
+        ("|e_ss|", "ess_pct", gate.ess_max_pct),
+    ):
         value = math.nan if st[key] is None else abs(st[key])
         if not value <= limit:  # a missing value (no completed trial) fails too
             out.append(f"{name} {value:.2f} % > {limit:g} %")
@@ -142,17 +194,23 @@ def screen_failures(row: dict[str, Any], ref: dict[str, Any] | None, gate: Scree
 
 
 def screen_policies(
-    candidates: Sequence[PolicySpec], reference: PolicySpec | None = "efold-authors",
-    sinusoid_trials: int = SCREEN_SINUSOID_TRIALS, step_trials: int = SCREEN_STEP_TRIALS, seed: int = SCREEN_SEED, gate: ScreenGate | None = None, workers: int = 1,
+    candidates: Sequence[PolicySpec],
+    reference: PolicySpec | None = "efold-authors",
+    sinusoid_trials: int = SCREEN_SINUSOID_TRIALS,
+    step_trials: int = SCREEN_STEP_TRIALS,
+    seed: int = SCREEN_SEED,
+    gate: ScreenGate | None = None,
+    workers: int = 1,
     progress: bool = True,
 ) -> dict[str, Any]:
     """A pre-declared gate for picking a policy: short sinusoid and step runs on seeds no table uses.
 
     Every candidate and the ``reference`` (``None``: no comparison) run ``sinusoid_trials`` trials per sinusoid
     condition and ``step_trials`` step trials from ``seed``; a candidate *passes* when it meets every limit of
-    ``gate`` (:class:`ScreenGate`). The point is to fix the rule before looking: the tables' seeds (:data:`~efold_lib.common.TEST_SEED`) stay
-    unseen, so the tables measure the pick rather than confirm it. Returns ``{"gate", "seed", "reference",
-    "candidates": [{policy, epoch, sinusoid: [...], step: {...}, passed, failures}], "passed": [labels]}``.
+    ``gate`` (:class:`ScreenGate`). The point is to fix the rule before looking: the tables' seeds
+    (:data:`~efold_lib.common.TEST_SEED`) stay unseen, so the tables measure the pick rather than confirm it.
+    Returns ``{"gate", "seed", "reference", "candidates": [{policy, epoch, sinusoid: [...], step: {...}, passed,
+    failures}], "passed": [labels]}``.
     """
     if not candidates:
         raise ValueError("no candidates to screen")
@@ -167,7 +225,15 @@ def screen_policies(
         row["failures"] = screen_failures(row, ref, gate)
         row["passed"] = not row["failures"]
         rows.append(row)
-    return json_safe({"what": "screen: sinusoid and step trials on seeds no table uses, against a gate fixed "
-                              "before the run", "gate": asdict(gate), "seed": int(seed),
-                      "sinusoid_trials": int(sinusoid_trials), "step_trials": int(step_trials), "reference": ref,
-                      "candidates": rows, "passed": [r["policy"] for r in rows if r["passed"]]})
+    return json_safe(
+        {
+            "what": "screen: sinusoid and step trials on seeds no table uses, against a gate fixed before the run",
+            "gate": asdict(gate),
+            "seed": int(seed),
+            "sinusoid_trials": int(sinusoid_trials),
+            "step_trials": int(step_trials),
+            "reference": ref,
+            "candidates": rows,
+            "passed": [r["policy"] for r in rows if r["passed"]],
+        }
+    )

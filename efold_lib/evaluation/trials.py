@@ -24,10 +24,30 @@ from efold_lib.evaluation.rollouts import Rollout, rollout, sequential_validatio
 from efold_lib.goals import Sinusoid, Step
 
 __all__ = [
-    "DEFAULT_SEED", "DEFAULT_TRIALS", "PROTOCOLS", "SINUSOID_CONDITIONS", "SINUSOID_STEPS", "SINUSOID_TRIALS",
-    "STANDARD_TRIALS", "STEP_KEYS", "STEP_ONSET", "STEP_STEPS", "STEP_TARGET", "STEP_TRIALS", "TRACKING_KEYS",
-    "VALIDATION_TRIALS", "EnvCache", "PolicySpec", "policy_label", "resolve_policy", "run_trial",
-    "sinusoid_trial", "standard_trial", "step_response", "step_trial", "validation_trial",
+    "DEFAULT_SEED",
+    "DEFAULT_TRIALS",
+    "PROTOCOLS",
+    "SINUSOID_CONDITIONS",
+    "SINUSOID_STEPS",
+    "SINUSOID_TRIALS",
+    "STANDARD_TRIALS",
+    "STEP_KEYS",
+    "STEP_ONSET",
+    "STEP_STEPS",
+    "STEP_TARGET",
+    "STEP_TRIALS",
+    "TRACKING_KEYS",
+    "VALIDATION_TRIALS",
+    "EnvCache",
+    "PolicySpec",
+    "policy_label",
+    "resolve_policy",
+    "run_trial",
+    "sinusoid_trial",
+    "standard_trial",
+    "step_response",
+    "step_trial",
+    "validation_trial",
 ]
 
 DEFAULT_SEED = TEST_SEED
@@ -51,7 +71,10 @@ STANDARD_TRIALS = 100
 """Episodes of the standard protocol."""
 PROTOCOLS: tuple[str, ...] = ("sinusoid", "step", "validation", "standard")
 DEFAULT_TRIALS: dict[str, int] = {
-    "sinusoid": SINUSOID_TRIALS, "step": STEP_TRIALS, "validation": VALIDATION_TRIALS, "standard": STANDARD_TRIALS,
+    "sinusoid": SINUSOID_TRIALS,
+    "step": STEP_TRIALS,
+    "validation": VALIDATION_TRIALS,
+    "standard": STANDARD_TRIALS,
 }
 
 TRACKING_KEYS: tuple[str, ...] = ("mse", "latency_steps", "latency_s", "saturation_pct", "energy_per_100_steps")
@@ -135,19 +158,31 @@ def step_trial(
 def validation_trial(policy: Any, seed: int, env: EfoldBlockEnv | None = None) -> dict[str, Any]:
     """One trial of :func:`sequential_validation` (3 goals held 100 steps), seeded ``seed``."""
     res = sequential_validation(policy, n_trials=1, seed=seed, env=env)
-    return {"seed": int(seed), "final_errors": [finite_or_none(e) for e in res.final_errors],
-            "dropped": bool(res.drops), "diverged": bool(res.diverged), "env_steps": res.env_steps}
+    return {
+        "seed": int(seed),
+        "final_errors": [finite_or_none(e) for e in res.final_errors],
+        "dropped": bool(res.drops),
+        "diverged": bool(res.diverged),
+        "env_steps": res.env_steps,
+    }
 
 
 def standard_trial(policy: Any, seed: int, env: EfoldBlockEnv | None = None) -> dict[str, Any]:
     """One of :func:`standard_episodes` (a random goal held for 100 steps), seeded ``seed``."""
     res = standard_episodes(policy, n_episodes=1, seed=seed, env=env)
-    return {"seed": int(seed), "final_error": finite_or_none(res.final_errors[0]), "dropped": bool(res.drops),
-            "env_steps": res.env_steps}
+    return {
+        "seed": int(seed),
+        "final_error": finite_or_none(res.final_errors[0]),
+        "dropped": bool(res.drops),
+        "env_steps": res.env_steps,
+    }
 
 
 _ENV_SETTINGS: dict[str, tuple[str, int | None]] = {
-    "sinusoid": ("dense", None), "step": ("dense", None), "validation": ("sparse", 300), "standard": ("sparse", 100),
+    "sinusoid": ("dense", None),
+    "step": ("dense", None),
+    "validation": ("sparse", 300),
+    "standard": ("sparse", 100),
 }
 
 
@@ -180,5 +215,3 @@ class EnvCache:
         for env in self.envs.values():
             env.close()
         self.envs.clear()
-
-

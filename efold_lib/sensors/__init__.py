@@ -55,28 +55,61 @@ from typing import Any
 
 _LAZY = {
     # base
-    "Reading": "base", "Sensor": "base", "SensorError": "base", "DeviceError": "base", "HoldLast": "base",
-    "Unwrapper": "base", "SensorTrace": "base", "record": "base", "wrap": "base",
+    "Reading": "base",
+    "Sensor": "base",
+    "SensorError": "base",
+    "DeviceError": "base",
+    "HoldLast": "base",
+    "Unwrapper": "base",
+    "SensorTrace": "base",
+    "record": "base",
+    "wrap": "base",
     # imu
-    "ImuSpec": "imu", "MPU6050": "imu", "SimulatedImu": "imu", "ideal_spec": "imu",
+    "ImuSpec": "imu",
+    "MPU6050": "imu",
+    "SimulatedImu": "imu",
+    "ideal_spec": "imu",
     # aruco
-    "DEFAULT_DICTIONARY": "aruco", "MarkerDetection": "aruco", "CameraIntrinsics": "aruco", "CharucoSpec": "aruco",
-    "ArucoExtractor": "aruco", "dictionary_names": "aruco", "get_dictionary": "aruco", "make_detector": "aruco",
-    "detect_markers": "aruco", "corners_angle": "aruco", "draw_detections": "aruco", "marker_image": "aruco",
-    "calibrate_charuco": "aruco", "render_charuco_views": "aruco", "dictionary_size": "aruco",
+    "DEFAULT_DICTIONARY": "aruco",
+    "MarkerDetection": "aruco",
+    "CameraIntrinsics": "aruco",
+    "CharucoSpec": "aruco",
+    "ArucoExtractor": "aruco",
+    "dictionary_names": "aruco",
+    "get_dictionary": "aruco",
+    "make_detector": "aruco",
+    "detect_markers": "aruco",
+    "corners_angle": "aruco",
+    "draw_detections": "aruco",
+    "marker_image": "aruco",
+    "calibrate_charuco": "aruco",
+    "render_charuco_views": "aruco",
+    "dictionary_size": "aruco",
     # camera
-    "FrameSource": "camera", "SimulatedCamera": "camera", "CameraSensor": "camera",
+    "FrameSource": "camera",
+    "SimulatedCamera": "camera",
+    "CameraSensor": "camera",
     "simulated_camera_sensor": "camera",
     # devices
-    "parse_imu_line": "devices", "ImuSample": "devices", "ImuStreamSource": "devices", "WebcamSource": "devices",
+    "parse_imu_line": "devices",
+    "ImuSample": "devices",
+    "ImuStreamSource": "devices",
+    "WebcamSource": "devices",
     "find_webcam": "devices",
     # tactile
-    "TOUCH_ENV_ID": "tactile", "TOUCH_GROUPS": "tactile", "TouchReading": "tactile", "make_touch_env": "tactile",
-    "touch_sensor_names": "tactile", "touch_reading": "tactile", "touch_rollout": "tactile",
+    "TOUCH_ENV_ID": "tactile",
+    "TOUCH_GROUPS": "tactile",
+    "TouchReading": "tactile",
+    "make_touch_env": "tactile",
+    "touch_sensor_names": "tactile",
+    "touch_reading": "tactile",
+    "touch_rollout": "tactile",
     # notebook demo
     "BlockDemo": "demo",
     # printable markers
-    "write_marker": "markers", "photo_markers": "markers", "SHARED_PHOTOS_DIR": "markers",
+    "write_marker": "markers",
+    "photo_markers": "markers",
+    "SHARED_PHOTOS_DIR": "markers",
 }
 
 __all__ = [*_LAZY]

@@ -74,15 +74,20 @@ def dictionary_size(dictionary: str | cv2.aruco.Dictionary) -> int:
     return int(get_dictionary(dictionary).bytesList.shape[0])
 
 
-def make_detector(dictionary: str | cv2.aruco.Dictionary = DEFAULT_DICTIONARY,
-                  refine: str = "subpix") -> cv2.aruco.ArucoDetector:
+def make_detector(
+    dictionary: str | cv2.aruco.Dictionary = DEFAULT_DICTIONARY, refine: str = "subpix"
+) -> cv2.aruco.ArucoDetector:
     """An ``ArucoDetector`` with OpenCV's default parameters, except the corner refinement.
 
     ``refine``: ``"subpix"`` (default: sub-pixel corners, the angle error drops by about 3x for a
     fraction of a millisecond), ``"contour"``, ``"apriltag"`` or ``"none"`` (OpenCV's default).
     """
-    methods = {"none": cv2.aruco.CORNER_REFINE_NONE, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
-               "contour": cv2.aruco.CORNER_REFINE_CONTOUR, "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
+    methods = {
+        "none": cv2.aruco.CORNER_REFINE_NONE,
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+        "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+        "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+    }
     if refine not in methods:
         raise SensorError(f"refine must be one of {sorted(methods)}, got {refine!r}")
     params = cv2.aruco.DetectorParameters()
@@ -112,8 +117,11 @@ class MarkerDetection:
         return float(np.mean(np.linalg.norm(self.corners - np.roll(self.corners, -1, axis=0), axis=1)))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "angle_deg": round(self.angle_deg, 4) + 0.0,  # + 0.0: no "-0.0"
-                "corners": [[round(float(x), 3), round(float(y), 3)] for x, y in self.corners]}
+        return {
+            "id": self.id,
+            "angle_deg": round(self.angle_deg, 4) + 0.0,  # + 0.0: no "-0.0"
+            "corners": [[round(float(x), 3), round(float(y), 3)] for x, y in self.corners],
+        }
 
 
 def corners_angle(corners: np.ndarray) -> float:
@@ -168,8 +176,9 @@ def detect_markers(
     return out
 
 
-def draw_detections(image: np.ndarray, detections: Sequence[MarkerDetection], color=(255, 0, 255),
-                    thickness: int | None = None) -> np.ndarray:
+def draw_detections(
+    image: np.ndarray, detections: Sequence[MarkerDetection], color=(255, 0, 255), thickness: int | None = None
+) -> np.ndarray:
     """A copy of ``image`` (as 3-channel) with each marker's outline, id, angle and top-edge arrow drawn."""
     out = image.copy()
     if out.ndim == 2:
@@ -182,15 +191,31 @@ def draw_detections(image: np.ndarray, detections: Sequence[MarkerDetection], co
         c = d.center
         r = 0.5 * d.side_px
         tip = c + r * np.array([math.cos(d.angle), -math.sin(d.angle)])
-        cv2.arrowedLine(out, tuple(int(v) for v in np.round(c)), tuple(int(v) for v in np.round(tip)),
-                        (0, 160, 255), th, cv2.LINE_AA, tipLength=0.25)
-        cv2.putText(out, f"{d.id}: {d.angle_deg:.1f}", tuple(int(v) for v in np.round(c + [-r, -r - 4])),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4 * th, color, th, cv2.LINE_AA)
+        cv2.arrowedLine(
+            out,
+            tuple(int(v) for v in np.round(c)),
+            tuple(int(v) for v in np.round(tip)),
+            (0, 160, 255),
+            th,
+            cv2.LINE_AA,
+            tipLength=0.25,
+        )
+        cv2.putText(
+            out,
+            f"{d.id}: {d.angle_deg:.1f}",
+            tuple(int(v) for v in np.round(c + [-r, -r - 4])),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4 * th,
+            color,
+            th,
+            cv2.LINE_AA,
+        )
     return out
 
 
-def marker_image(marker_id: int, side_px: int, dictionary: str | cv2.aruco.Dictionary = DEFAULT_DICTIONARY,
-                 border_bits: int = 1) -> np.ndarray:
+def marker_image(
+    marker_id: int, side_px: int, dictionary: str | cv2.aruco.Dictionary = DEFAULT_DICTIONARY, border_bits: int = 1
+) -> np.ndarray:
     """The marker ``marker_id`` as a ``side_px`` square uint8 image (black border included, no white margin)."""
     d = get_dictionary(dictionary)
     n = int(d.bytesList.shape[0])
@@ -220,8 +245,11 @@ class CameraIntrinsics:
     def from_fov(cls, width: int, height: int, hfov_deg: float) -> CameraIntrinsics:
         """Ideal intrinsics of a ``width`` x ``height`` camera with horizontal field of view ``hfov_deg``."""
         f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
-        return cls(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]), np.zeros(5),
-                   (int(width), int(height)))
+        return cls(
+            np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]),
+            np.zeros(5),
+            (int(width), int(height)),
+        )
 
     def undistort(self, points: np.ndarray) -> np.ndarray:
         """Pixel points (N, 2) with lens distortion removed (still in pixels)."""
@@ -229,8 +257,12 @@ class CameraIntrinsics:
         return cv2.undistortPoints(p, self.camera_matrix, self.dist_coeffs, P=self.camera_matrix).reshape(-1, 2)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"camera_matrix": self.camera_matrix.tolist(), "dist_coeffs": self.dist_coeffs.tolist(),
-                "image_size": list(self.image_size) if self.image_size else None, "rms": self.rms}
+        return {
+            "camera_matrix": self.camera_matrix.tolist(),
+            "dist_coeffs": self.dist_coeffs.tolist(),
+            "image_size": list(self.image_size) if self.image_size else None,
+            "rms": self.rms,
+        }
 
     def save(self, path: str | Path) -> Path:
         p = Path(path)
@@ -243,8 +275,12 @@ class CameraIntrinsics:
         try:
             d = json.loads(Path(path).read_text(encoding="utf-8"))
             size = d.get("image_size")
-            return cls(np.array(d["camera_matrix"]), np.array(d.get("dist_coeffs", [0] * 5)),
-                       tuple(size) if size else None, d.get("rms"))
+            return cls(
+                np.array(d["camera_matrix"]),
+                np.array(d.get("dist_coeffs", [0] * 5)),
+                tuple(size) if size else None,
+                d.get("rms"),
+            )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise SensorError(f"{path}: not a camera intrinsics file ({exc})") from None
 
@@ -266,8 +302,9 @@ class CharucoSpec:
     legacy_pattern: bool = False
 
     def board(self) -> cv2.aruco.CharucoBoard:
-        b = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_length, self.marker_length,
-                                   get_dictionary(self.dictionary))
+        b = cv2.aruco.CharucoBoard(
+            (self.squares_x, self.squares_y), self.square_length, self.marker_length, get_dictionary(self.dictionary)
+        )
         b.setLegacyPattern(self.legacy_pattern)
         return b
 
@@ -308,15 +345,20 @@ def calibrate_charuco(
         obj_pts.append(obj.astype(np.float32))
         img_pts.append(imgp.astype(np.float32))
     if len(obj_pts) < 2:
-        raise SensorError(f"ChArUco calibration needs at least 2 views with >= {min_corners} corners; "
-                          f"{len(obj_pts)} of {len(images)} usable")
+        raise SensorError(
+            f"ChArUco calibration needs at least 2 views with >= {min_corners} corners; "
+            f"{len(obj_pts)} of {len(images)} usable"
+        )
     rms, k, dist, _, _ = cv2.calibrateCamera(obj_pts, img_pts, size, None, None, flags=flags)
     return CameraIntrinsics(k, dist.reshape(-1), size, float(rms))
 
 
 def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
-    return cv2.Rodrigues(np.array([rx, 0.0, 0.0]))[0] @ cv2.Rodrigues(np.array([0.0, ry, 0.0]))[0] \
+    return (
+        cv2.Rodrigues(np.array([rx, 0.0, 0.0]))[0]
+        @ cv2.Rodrigues(np.array([0.0, ry, 0.0]))[0]
         @ cv2.Rodrigues(np.array([0.0, 0.0, rz]))[0]
+    )
 
 
 def render_charuco_views(
@@ -422,8 +464,15 @@ class ArucoExtractor:
         self._hold.reset()
         self._unwrap.reset()
         self._t: float | None = None
-        self.stats = {"frames": 0, "valid": 0, "lost": 0, "wrong_id": 0, "ambiguous": 0, "bad_frames": 0,
-                      "rejected_time": 0}
+        self.stats = {
+            "frames": 0,
+            "valid": 0,
+            "lost": 0,
+            "wrong_id": 0,
+            "ambiguous": 0,
+            "bad_frames": 0,
+            "rejected_time": 0,
+        }
 
     def rezero(self, angle: float = 0.0) -> None:
         """Make the current (last valid) unwrapped angle read as ``angle`` (rad) from now on."""
@@ -438,8 +487,13 @@ class ArucoExtractor:
         assert self.intrinsics is not None and self.marker_length_m is not None
         h = self.marker_length_m / 2
         obj = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], dtype=np.float64)
-        ok, rvec, tvec = cv2.solvePnP(obj, corners.reshape(4, 1, 2), self.intrinsics.camera_matrix,
-                                      self.intrinsics.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        ok, rvec, tvec = cv2.solvePnP(
+            obj,
+            corners.reshape(4, 1, 2),
+            self.intrinsics.camera_matrix,
+            self.intrinsics.dist_coeffs,
+            flags=cv2.SOLVEPNP_IPPE_SQUARE,
+        )
         if not ok:
             return corners_angle(self.intrinsics.undistort(corners)), {}
         x_axis = cv2.Rodrigues(rvec)[0][:, 0]  # the marker's x axis in camera coordinates (x right, y down)
@@ -469,12 +523,22 @@ class ArucoExtractor:
         keep = np.arange(ids.size) if self.marker_id is None else np.flatnonzero(ids == self.marker_id)
         if keep.size == 0:
             self.stats["wrong_id"] += 1
-            return self._hold.invalid(tt, f"marker {self.marker_id} not among the ids found {sorted(ids.tolist())}",
-                                      n_markers=int(ids.size), ids=ids.tolist(), detection_ms=ms)
+            return self._hold.invalid(
+                tt,
+                f"marker {self.marker_id} not among the ids found {sorted(ids.tolist())}",
+                n_markers=int(ids.size),
+                ids=ids.tolist(),
+                detection_ms=ms,
+            )
         if keep.size > 1:
             self.stats["ambiguous"] += 1
-            return self._hold.invalid(tt, f"{keep.size} candidate markers (ids {ids[keep].tolist()}); expected one",
-                                      n_markers=int(ids.size), ids=ids.tolist(), detection_ms=ms)
+            return self._hold.invalid(
+                tt,
+                f"{keep.size} candidate markers (ids {ids[keep].tolist()}); expected one",
+                n_markers=int(ids.size),
+                ids=ids.tolist(),
+                detection_ms=ms,
+            )
         c = np.asarray(corners[int(keep[0])], dtype=np.float64).reshape(4, 2)
         extra: dict[str, Any] = {}
         if self.intrinsics is not None and self.marker_length_m is not None:
@@ -485,5 +549,6 @@ class ArucoExtractor:
             raw = corners_angle(c)
         self.stats["valid"] += 1
         angle = self._unwrap(raw) - self.offset
-        return self._hold.valid(angle, tt, id=int(ids[keep[0]]), corners=c, raw_angle=raw,
-                                n_markers=int(ids.size), detection_ms=ms, **extra)
+        return self._hold.valid(
+            angle, tt, id=int(ids[keep[0]]), corners=c, raw_angle=raw, n_markers=int(ids.size), detection_ms=ms, **extra
+        )

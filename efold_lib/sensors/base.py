@@ -72,6 +72,7 @@ class Reading:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-friendly dict (numpy arrays in ``extra`` become lists)."""
+
         def plain(v: Any) -> Any:
             if isinstance(v, np.ndarray):
                 return v.tolist()
@@ -83,8 +84,14 @@ class Reading:
                 return [plain(x) for x in v]
             return v
 
-        return {"angle": self.angle, "valid": self.valid, "stale": self.stale, "timestamp": self.timestamp,
-                "source": self.source, "extra": plain(self.extra)}
+        return {
+            "angle": self.angle,
+            "valid": self.valid,
+            "stale": self.stale,
+            "timestamp": self.timestamp,
+            "source": self.source,
+            "extra": plain(self.extra),
+        }
 
 
 @runtime_checkable

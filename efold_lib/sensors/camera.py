@@ -30,8 +30,9 @@ class FrameSource(Protocol):
 
     source: str
 
-    def frame(self, true_angle: float | None = None, t: float | None = None) -> tuple[np.ndarray | None, float]:
-        ...  # pragma: no cover
+    def frame(
+        self, true_angle: float | None = None, t: float | None = None
+    ) -> tuple[np.ndarray | None, float]: ...  # pragma: no cover
 
 
 _SKIN_GREY = 184.0  # grey level of the occluding finger (luma of a light skin tone)
@@ -138,12 +139,11 @@ class SimulatedCamera:
             edge = max(1, b // 60)
             tex[:edge, :] = tex[-edge:, :] = tex[:, :edge] = tex[:, -edge:] = 185  # the block's bevelled rim
             o = (b - m) // 2
-            tex[o:o + m, o:o + m] = np.where(marker_image(marker_id, m, self.dictionary) > 127, 235, 20)
+            tex[o : o + m, o : o + m] = np.where(marker_image(marker_id, m, self.dictionary) > 127, 235, 20)
             self._tex_cache[key] = (tex, np.ones((b, b), np.float32))
         return self._tex_cache[key]
 
-    def _paste(self, canvas: np.ndarray, tex: np.ndarray, mask: np.ndarray, cx: float, cy: float,
-               angle: float) -> None:
+    def _paste(self, canvas: np.ndarray, tex: np.ndarray, mask: np.ndarray, cx: float, cy: float, angle: float) -> None:
         """Composite ``tex`` turned by ``angle`` (rad, counter-clockwise) centred at (cx, cy) onto ``canvas``."""
         ss = self.ss
         half = 0.5 * math.sqrt(2.0) * tex.shape[0] / ss + 2
@@ -163,15 +163,15 @@ class SimulatedCamera:
         cx1, cy1 = min(x1, canvas.shape[1]), min(y1, canvas.shape[0])
         if cx1 <= cx0 or cy1 <= cy0:
             return
-        sub_t = small_t[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
-        sub_m = small_m[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
+        sub_t = small_t[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        sub_m = small_m[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
         region = canvas[cy0:cy1, cx0:cx1]
         region *= 1.0 - sub_m
         region += sub_m * sub_t
 
     def _background(self) -> np.ndarray:
         if self._bg is None or self._bg.shape != (self.height, self.width):
-            yy, xx = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
+            yy, xx = np.mgrid[0 : self.height, 0 : self.width].astype(np.float32)
             self._bg = (55.0 + 6.0 * np.sin(xx / 23.0) * np.cos(yy / 31.0)).astype(np.float32)  # a dull table
             self._ramp = (xx[0] / max(1, self.width - 1)).astype(np.float32)
         return self._bg
@@ -182,7 +182,7 @@ class SimulatedCamera:
         if self._bank is None or self._bank.size < 4 * n:
             self._bank = self.rng.standard_normal(4 * n, dtype=np.float32)
         o = int(self.rng.integers(0, self._bank.size - n + 1))
-        return self._bank[o:o + n].reshape(shape)
+        return self._bank[o : o + n].reshape(shape)
 
     def render(self, angle: float, t: float | None = None) -> np.ndarray:
         """One RGB uint8 frame with the block at ``angle`` (rad); effects as set on the attributes.
@@ -243,8 +243,11 @@ class SimulatedCamera:
             return None, tt
         img = self.render(true_angle, tt)
         period = 1.0 / self.fps
-        self._next_frame_t = tt + period if self._next_frame_t is None else \
-            self._next_frame_t + period * max(1, math.floor((tt + 1e-9 - self._next_frame_t) / period) + 1)
+        self._next_frame_t = (
+            tt + period
+            if self._next_frame_t is None
+            else self._next_frame_t + period * max(1, math.floor((tt + 1e-9 - self._next_frame_t) / period) + 1)
+        )
         self.frames += 1
         return img, tt
 
@@ -307,12 +310,15 @@ class CameraSensor:
             self.camera.close()
 
 
-def simulated_camera_sensor(seed: int | None = None, timeout_s: float = 0.5, extractor_id: int | None = None,
-                            **camera_kw: Any) -> CameraSensor:
+def simulated_camera_sensor(
+    seed: int | None = None, timeout_s: float = 0.5, extractor_id: int | None = None, **camera_kw: Any
+) -> CameraSensor:
     """A :class:`CameraSensor` over a :class:`SimulatedCamera` (``camera_kw``), tracking the camera's marker id
     (or ``extractor_id``), with the same dictionary."""
     cam = SimulatedCamera(seed=seed, **camera_kw)
-    ex = ArucoExtractor(marker_id=cam.marker_id if extractor_id is None else extractor_id,
-                        dictionary=cam.dictionary, timeout_s=timeout_s)
+    ex = ArucoExtractor(
+        marker_id=cam.marker_id if extractor_id is None else extractor_id,
+        dictionary=cam.dictionary,
+        timeout_s=timeout_s,
+    )
     return CameraSensor(cam, ex)
-

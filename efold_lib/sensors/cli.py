@@ -29,8 +29,10 @@ def _cmd_marker(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"cannot write {str(args.out)!r}: {exc.strerror or exc}") from None
     extra = f", {info['pixels']} px at {info['dpi']:g} dpi" if "dpi" in info else ""
-    print(f"wrote {info['path']}: {info['dictionary']} id {info['id']}, black square {info['size_mm']:g} mm, "
-          f"white margin {info['margin_mm']:g} mm{extra}. Print at 100 % scale (no 'fit to page').")
+    print(
+        f"wrote {info['path']}: {info['dictionary']} id {info['id']}, black square {info['size_mm']:g} mm, "
+        f"white margin {info['margin_mm']:g} mm{extra}. Print at 100 % scale (no 'fit to page')."
+    )
     return 0
 
 
@@ -51,8 +53,9 @@ def _cmd_aruco_angle(args: argparse.Namespace) -> int:
         from efold_lib.sensors.aruco import MarkerDetection, draw_detections
 
         img = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-        dets = [MarkerDetection(m["id"], np.array(m["corners"]), math.radians(m["angle_deg"]))
-                for m in result["markers"]]
+        dets = [
+            MarkerDetection(m["id"], np.array(m["corners"]), math.radians(m["angle_deg"])) for m in result["markers"]
+        ]
         if not cv2.imwrite(str(args.annotate), draw_detections(img, dets)):
             raise CliError(f"cannot write {str(args.annotate)!r} (unknown image extension or unwritable folder)")
     print(text)

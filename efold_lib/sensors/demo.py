@@ -65,9 +65,11 @@ class BlockDemo:
         r = self.last["camera"]
         dets = [MarkerDetection(r.extra["id"], r.extra["corners"], float(r.extra["raw_angle"]))] if r.valid else []
         out = draw_detections(frame, dets)
-        lines = [f"true   {math.degrees(self.last['true']):8.2f} deg",
-                 f"camera {math.degrees(r.angle):8.2f} deg" + ("" if r.valid else " (held, marker lost)"),
-                 f"imu    {math.degrees(self.last['imu'].angle):8.2f} deg"]
+        lines = [
+            f"true   {math.degrees(self.last['true']):8.2f} deg",
+            f"camera {math.degrees(r.angle):8.2f} deg" + ("" if r.valid else " (held, marker lost)"),
+            f"imu    {math.degrees(self.last['imu'].angle):8.2f} deg",
+        ]
         for i, text in enumerate(lines):
             cv2.putText(out, text, (8, 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
         return out
@@ -78,8 +80,9 @@ class BlockDemo:
 
         angle = w.FloatSlider(value=math.degrees(self.angle), min=-360, max=360, step=1, description="angle (deg)")
         occ = w.FloatSlider(value=0.0, min=0.0, max=1.0, step=0.05, description="occlusion")
-        noise = w.FloatSlider(value=self.camera_sensor.camera.noise_std, min=0.0, max=20.0, step=1.0,
-                              description="noise")
+        noise = w.FloatSlider(
+            value=self.camera_sensor.camera.noise_std, min=0.0, max=20.0, step=1.0, description="noise"
+        )
         image = w.Image(format="png")
         text = w.HTML()
 
@@ -87,9 +90,11 @@ class BlockDemo:
             out = self.move_to(math.radians(angle.value), occ.value, noise.value)
             image.value = cv2.imencode(".png", cv2.cvtColor(out["frame"], cv2.COLOR_RGB2BGR))[1].tobytes()
             c, i = out["camera"], out["imu"]
-            text.value = (f"t = {out['t']:.2f} s | camera: valid={c.valid}, stale={c.stale}, "
-                          f"error {math.degrees(c.angle - out['true']):+.2f} deg | "
-                          f"IMU error {math.degrees(i.angle - out['true']):+.3f} deg")
+            text.value = (
+                f"t = {out['t']:.2f} s | camera: valid={c.valid}, stale={c.stale}, "
+                f"error {math.degrees(c.angle - out['true']):+.2f} deg | "
+                f"IMU error {math.degrees(i.angle - out['true']):+.3f} deg"
+            )
 
         for s in (angle, occ, noise):
             s.observe(update, names="value")

@@ -96,8 +96,11 @@ def parse_imu_line(line: str | bytes) -> ImuSample | None:
             fields[m.group(1)] = m.group(2)
     present = [k for k in _KEYS if k in fields]
     if len(present) != 1:
-        raise ValueError("expected exactly one of angle, angle_deg, gz, gz_dps" if not present
-                         else f"several values in one line: {present}")
+        raise ValueError(
+            "expected exactly one of angle, angle_deg, gz, gz_dps"
+            if not present
+            else f"several values in one line: {present}"
+        )
     key = present[0]
     kind, factor = _KEYS[key]
 
@@ -179,7 +182,7 @@ class ImuStreamSource:
             raise DeviceError(f"no serial port {port!r} (no such device)")
         try:
             ser = serial.Serial(port, baudrate=int(baudrate), timeout=0)
-        except Exception as exc:  # serial.SerialException and OS errors
+        except Exception as exc:  # noqa: BLE001 - serial.SerialException and OS errors
             raise DeviceError(f"cannot open serial port {port!r}: {exc}") from None
         return cls(_Serial(ser), f"serial://{port}?baud={int(baudrate)}", timeout_s, **kw)
 
@@ -353,7 +356,7 @@ class _Serial:
         try:
             n = self.ser.in_waiting
             return self.ser.read(min(n, 4096)) if n else b""
-        except Exception as exc:  # serial.SerialException on unplug
+        except Exception as exc:  # noqa: BLE001 - serial.SerialException on unplug
             raise OSError(f"serial port failed: {exc}") from None
 
     def close(self) -> None:
@@ -397,8 +400,15 @@ class WebcamSource:
     Frames are BGR uint8 as OpenCV delivers them, stamped with ``time.monotonic()`` at arrival.
     """
 
-    def __init__(self, device: int | str = 0, width: int | None = None, height: int | None = None,
-                 fps: float | None = None, open_timeout_s: float = 5.0, read_timeout_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        device: int | str = 0,
+        width: int | None = None,
+        height: int | None = None,
+        fps: float | None = None,
+        open_timeout_s: float = 5.0,
+        read_timeout_s: float = 2.0,
+    ) -> None:
         import cv2
 
         _quiet_opencv()
@@ -414,22 +424,29 @@ class WebcamSource:
                 raise DeviceError(f"no webcam or video at {device!r} (no such file or device)")
         else:
             raise DeviceError(f"webcam device must be an index or a path/URL, got {device!r}")
-        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
-                  cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)]
+        params = [
+            cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+            int(open_timeout_s * 1000),
+            cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+            int(read_timeout_s * 1000),
+        ]
         box: dict[str, Any] = {}
 
         def _open() -> None:
             try:
                 cap = cv2.VideoCapture(device, cv2.CAP_ANY, params)
                 if cap.isOpened():
-                    for prop, v in ((cv2.CAP_PROP_FRAME_WIDTH, width), (cv2.CAP_PROP_FRAME_HEIGHT, height),
-                                    (cv2.CAP_PROP_FPS, fps)):
+                    for prop, v in (
+                        (cv2.CAP_PROP_FRAME_WIDTH, width),
+                        (cv2.CAP_PROP_FRAME_HEIGHT, height),
+                        (cv2.CAP_PROP_FPS, fps),
+                    ):
                         if v:
                             cap.set(prop, float(v))
                     ok, img = cap.read()
                     box["first"] = img if ok else None
                 box["cap"] = cap
-            except Exception as exc:  # pragma: no cover - backend specific
+            except Exception as exc:  # noqa: BLE001  # pragma: no cover - backend specific
                 box["error"] = exc
 
         opener = threading.Thread(target=_open, name=f"open-{self.source}", daemon=True)

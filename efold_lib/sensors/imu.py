@@ -64,8 +64,13 @@ class ImuSpec:
     rate_hz: float = 100.0
 
     def __post_init__(self) -> None:
-        for name in ("noise_density_dps_rthz", "zero_rate_offset_dps", "scale_tolerance", "lsb_dps",
-                     "bias_walk_dps_rts"):
+        for name in (
+            "noise_density_dps_rthz",
+            "zero_rate_offset_dps",
+            "scale_tolerance",
+            "lsb_dps",
+            "bias_walk_dps_rts",
+        ):
             v = finite_float(getattr(self, name))
             if v is None or v < 0:
                 raise SensorError(f"ImuSpec.{name} must be a finite number >= 0, got {getattr(self, name)!r}")
@@ -205,12 +210,16 @@ class SimulatedImu:
         if tt is None or theta is None:
             self.rejected += 1
             now = tt if tt is not None else (self._t if self._t is not None else 0.0)
-            return self._hold.invalid(now, why or f"true angle {true_angle!r} is not a finite number",
-                                      rejected=self.rejected)
+            return self._hold.invalid(
+                now, why or f"true angle {true_angle!r} is not a finite number", rejected=self.rejected
+            )
         k_now = int(math.floor(tt * self.spec.rate_hz + 1e-9))
         if self._t is None:  # first read: start here
-            self._estimate = (theta if self.initial_angle is None else self.initial_angle) \
-                if self._estimate is None else self._estimate
+            self._estimate = (
+                (theta if self.initial_angle is None else self.initial_angle)
+                if self._estimate is None
+                else self._estimate
+            )
             self._k, self._true_k = k_now, theta
         elif k_now > self._k:
             n = k_now - self._k
@@ -227,8 +236,9 @@ class SimulatedImu:
             self._k, self._true_k = k_now, float(th[-1])
         self._t, self._true_t = tt, theta
         assert self._estimate is not None
-        return self._hold.valid(self._estimate, tt, bias_estimate=self.bias_estimate, bias=self.bias,
-                                samples=self.samples)
+        return self._hold.valid(
+            self._estimate, tt, bias_estimate=self.bias_estimate, bias=self.bias, samples=self.samples
+        )
 
     def __repr__(self) -> str:
         return f"SimulatedImu(spec={self.spec!r}, source={self.source!r})"
@@ -236,6 +246,12 @@ class SimulatedImu:
 
 def ideal_spec(**overrides: Any) -> ImuSpec:
     """An error-free gyro spec (no noise, bias, scale error, quantisation), with ``overrides`` applied."""
-    base = replace(MPU6050, noise_density_dps_rthz=0.0, zero_rate_offset_dps=0.0, scale_tolerance=0.0, lsb_dps=0.0,
-                   bias_walk_dps_rts=0.0)
+    base = replace(
+        MPU6050,
+        noise_density_dps_rthz=0.0,
+        zero_rate_offset_dps=0.0,
+        scale_tolerance=0.0,
+        lsb_dps=0.0,
+        bias_walk_dps_rts=0.0,
+    )
     return replace(base, **overrides)

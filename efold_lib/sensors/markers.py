@@ -23,8 +23,14 @@ SHARED_PHOTOS_DIR = SHARED_DIR / "data" / "aruco-photos"
 MM_PER_INCH = 25.4
 
 
-def write_marker(path: str | Path, marker_id: int = 0, size_mm: float = 40.0, dictionary: str = "DICT_4X4_50",
-                 dpi: float = 300.0, margin_mm: float | None = None) -> dict[str, Any]:
+def write_marker(
+    path: str | Path,
+    marker_id: int = 0,
+    size_mm: float = 40.0,
+    dictionary: str = "DICT_4X4_50",
+    dpi: float = 300.0,
+    margin_mm: float | None = None,
+) -> dict[str, Any]:
     """Write a printable marker: ``.png`` (pixels at ``dpi``, the DPI stored in the file) or ``.pdf`` (vector,
     true physical size on an A4 page, with a scale bar to check the print).
 
@@ -52,8 +58,14 @@ def write_marker(path: str | Path, marker_id: int = 0, size_mm: float = 40.0, di
         raise ValueError(f"marker id {marker_id} is outside 0..{n_ids - 1} of {dictionary}")
     n = int(d.markerSize) + 2  # cells per side incl. the black border
     cells = cv2.aruco.generateImageMarker(d, int(marker_id), n, borderBits=1)  # one pixel per cell
-    info: dict[str, Any] = {"path": str(p), "id": int(marker_id), "dictionary": dictionary, "size_mm": float(size_mm),
-                            "margin_mm": margin, "cells": n}
+    info: dict[str, Any] = {
+        "path": str(p),
+        "id": int(marker_id),
+        "dictionary": dictionary,
+        "size_mm": float(size_mm),
+        "margin_mm": margin,
+        "cells": n,
+    }
     p.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".png":
         from PIL import Image
@@ -65,7 +77,7 @@ def write_marker(path: str | Path, marker_id: int = 0, size_mm: float = 40.0, di
         true_dpi = side / (size_mm / MM_PER_INCH)  # exact for the rounded cell size
         pad = round(margin / MM_PER_INCH * true_dpi)
         img = np.full((side + 2 * pad, side + 2 * pad), 255, np.uint8)
-        img[pad:pad + side, pad:pad + side] = np.kron(cells, np.ones((cell_px, cell_px), np.uint8))
+        img[pad : pad + side, pad : pad + side] = np.kron(cells, np.ones((cell_px, cell_px), np.uint8))
         Image.fromarray(img).save(p, dpi=(true_dpi, true_dpi))
         info.update(pixels=int(img.shape[0]), marker_px=side, dpi=round(true_dpi, 3))
         return info
@@ -87,18 +99,37 @@ def write_marker(path: str | Path, marker_id: int = 0, size_mm: float = 40.0, di
     for r in range(n):
         for c in range(n):
             if cells[r, c] < 128:
-                ax.add_patch(Rectangle((x0 + c * cell, y0 + r * cell), cell, cell, facecolor="black",
-                                       edgecolor="black", linewidth=0.1))
-    ax.add_patch(Rectangle((x0 - margin, y0 - margin), block, block, fill=False, edgecolor="0.6",
-                           linewidth=0.4, linestyle=(0, (4, 4))))
+                ax.add_patch(
+                    Rectangle(
+                        (x0 + c * cell, y0 + r * cell), cell, cell, facecolor="black", edgecolor="black", linewidth=0.1
+                    )
+                )
+    ax.add_patch(
+        Rectangle(
+            (x0 - margin, y0 - margin), block, block, fill=False, edgecolor="0.6", linewidth=0.4, linestyle=(0, (4, 4))
+        )
+    )
     ty = y0 + size_mm + margin + 10
     bar = 50.0 if page_w >= 80 else 20.0
     ax.add_patch(Rectangle(((page_w - bar) / 2, ty), bar, 2.0, facecolor="black"))
     ax.text(page_w / 2, ty + 7, f"this bar is {bar:g} mm long", ha="center", va="top", fontsize=8)
-    ax.text(page_w / 2, ty + 14, f"ArUco {dictionary}, id {int(marker_id)}: black square {size_mm:g} mm, "
-            f"white margin {margin:g} mm (cut on the dashed line)", ha="center", va="top", fontsize=8)
-    ax.text(page_w / 2, ty + 20, "Print at 100 % scale (\"actual size\", not \"fit to page\"), "
-            "then measure the bar.", ha="center", va="top", fontsize=8)
+    ax.text(
+        page_w / 2,
+        ty + 14,
+        f"ArUco {dictionary}, id {int(marker_id)}: black square {size_mm:g} mm, "
+        f"white margin {margin:g} mm (cut on the dashed line)",
+        ha="center",
+        va="top",
+        fontsize=8,
+    )
+    ax.text(
+        page_w / 2,
+        ty + 20,
+        'Print at 100 % scale ("actual size", not "fit to page"), then measure the bar.',
+        ha="center",
+        va="top",
+        fontsize=8,
+    )
     fig.savefig(p, format="pdf")
     info.update(page_mm=[page_w, page_h])
     return info
@@ -119,5 +150,10 @@ def photo_markers(path: str | Path, dictionary: str = "DICT_4X4_50") -> dict[str
     if img is None:
         raise ValueError(f"cannot read image {str(p)!r}: not an image OpenCV can decode")
     dets = sorted(detect_markers(img, dictionary), key=lambda d: d.id)
-    return {"image": str(p), "dictionary": dictionary, "width": int(img.shape[1]), "height": int(img.shape[0]),
-            "markers": [d.to_dict() for d in dets]}
+    return {
+        "image": str(p),
+        "dictionary": dictionary,
+        "width": int(img.shape[1]),
+        "height": int(img.shape[0]),
+        "markers": [d.to_dict() for d in dets],
+    }

@@ -18,8 +18,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["TOUCH_ENV_ID", "TOUCH_GROUPS", "TouchReading", "make_touch_env", "touch_sensor_names", "touch_reading",
-           "touch_rollout"]
+__all__ = [
+    "TOUCH_ENV_ID",
+    "TOUCH_GROUPS",
+    "TouchReading",
+    "make_touch_env",
+    "touch_sensor_names",
+    "touch_reading",
+    "touch_rollout",
+]
 
 TOUCH_ENV_ID = "HandManipulateBlockRotateZ_ContinuousTouchSensors-v1"
 TOUCH_GROUPS = ("palm", "ff", "mf", "rf", "lf", "th")
@@ -96,15 +103,20 @@ def touch_rollout(policy: Any = None, n_steps: int = 50, seed: int = 0, threshol
             if policy is None:
                 action = rng.uniform(-1.0, 1.0, size=env.action_space.shape)
             else:
-                action = policy.act({"observation": obs["observation"][:61], "achieved_goal": obs["achieved_goal"],
-                                     "desired_goal": obs["desired_goal"]})
+                action = policy.act(
+                    {
+                        "observation": obs["observation"][:61],
+                        "achieved_goal": obs["achieved_goal"],
+                        "desired_goal": obs["desired_goal"],
+                    }
+                )
             obs, _, terminated, truncated, _ = env.step(action)
             r = touch_reading(env, threshold_n)
             force[k] = [r.force[g] for g in TOUCH_GROUPS]
             touching[k] = [r.touching[g] for g in TOUCH_GROUPS]
             yaw[k] = float(quat_yaw(obs["achieved_goal"][3:]))
             if terminated or truncated:
-                force, touching, yaw = force[:k + 1], touching[:k + 1], yaw[:k + 1]
+                force, touching, yaw = force[: k + 1], touching[: k + 1], yaw[: k + 1]
                 break
     finally:
         env.close()
