@@ -314,8 +314,10 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
         block = _block(text)
         fps_text = cam_label.inner_text()
         m = re.search(r"([\d.]+) fps sent", fps_text)
+        holds = re.search(r"holds (\d+)", text)
         print(f"browser camera frame rate, measured in the browser: {m.group(1) if m else '?'} frames/s "
-              f"({fps_text!r}); block {block:+.3f} rad vs marker {MARKER_HOLD:+.3f} rad 3 s after streaming began")
+              f"({fps_text!r}); block {block:+.3f} rad vs marker {MARKER_HOLD:+.3f} rad 3 s after streaming began; "
+              f"HOLD events so far: {holds.group(1) if holds else '?'}")
         assert "HOLD" not in text, f"HOLD with the browser camera streaming: {text}"
         assert abs(block - MARKER_HOLD) < 0.2, f"block {block:+.3f} rad, marker {MARKER_HOLD:+.3f} rad: {text}"
     with step("stop"):

@@ -399,3 +399,14 @@ def test_timing_verdict_explains_a_miss():
     assert "the loop itself is too slow" in idle
     with pytest.raises(ValueError):
         timing_verdict({"loop_ms_p99": math.nan})
+
+
+def test_source_menu_offers_the_browser_webcam_and_refuses_unknown_sources():
+    pytest.importorskip("anywidget")
+    app = TeleopApp(policy=ZERO, env=FollowEnv(), render=False)
+    values = [v for _, v in app.dropdown.options]
+    assert values[:4] == ["slider", "imu", "camera", "browser-camera"] and app.browser_camera is not None
+    assert app.browser_camera in app.widget.children[3].children[1].children  # rendered with the app
+    app.close()
+    with pytest.raises(ValueError, match="unknown source kind"):
+        make_app(sources=("slider", "telepathy"))

@@ -54,8 +54,8 @@ from efold_lib.teleop.sources import (
     make_imu_sensor,
 )
 
-__all__ = ["SOURCE_LABELS", "SLIDER_HELP", "AppStateError", "StripChart", "TeleopApp", "close_all_apps",
-           "encode_image", "status_text", "webcam_available"]
+__all__ = ["SLIDER_HELP", "SOURCE_LABELS", "AppStateError", "StripChart", "TeleopApp", "browser_camera_available",
+           "close_all_apps", "encode_image", "status_text", "webcam_available"]
 
 SOURCE_LABELS: dict[str, str] = {"slider": "slider (direct)", "imu": "simulated IMU", "camera": "simulated camera",
                                  "browser-camera": "browser webcam + printed marker",
@@ -89,6 +89,13 @@ atexit.register(close_all_apps, widgets=False)
 def status_text(html: str) -> str:
     """A status line's HTML as plain text."""
     return re.sub(r"\s+", " ", re.sub("<[^>]+>", "", html.replace("&nbsp;", " "))).strip()
+
+
+def browser_camera_available() -> bool:
+    """Whether the browser-webcam widget can be built (``anywidget`` is installed)."""
+    import importlib.util
+
+    return importlib.util.find_spec("anywidget") is not None
 
 
 def webcam_available() -> bool:
@@ -155,7 +162,8 @@ class TeleopApp:
         else:
             self.policy_name = str(getattr(policy, "name", None) or type(policy).__name__)
         if sources is None:
-            sources = ("slider", "imu", "camera", "browser-camera") + (("webcam",) if webcam_available() else ())
+            sources = ("slider", "imu", "camera") + (("browser-camera",) if browser_camera_available() else ()) \
+                + (("webcam",) if webcam_available() else ())
         unknown = [k for k in sources if k not in SOURCE_LABELS]
         if not sources or unknown:
             raise ValueError(f"unknown source kind(s) {unknown or sources!r}; use {', '.join(SOURCE_LABELS)}")
@@ -204,6 +212,8 @@ class TeleopApp:
         self.leash_slider.observe(self._on_leash, names="value")
         self.browser_camera: Any = None
         if "browser-camera" in self.kinds:
+            if not browser_camera_available():
+                raise ValueError("the browser-camera source needs anywidget (pip install -r requirements.txt)")
             from efold_lib.webcam_widget import BrowserCamera
 
             self.browser_camera = BrowserCamera()
