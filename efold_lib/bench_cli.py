@@ -29,7 +29,9 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
 
     q = sub.add_parser("soak", help="long real-time teleoperation run: memory and loop timing over time")
     q.add_argument("--seconds", type=float, default=1800.0, help="control time of the run in s (default 1800)")
-    q.add_argument("--source", choices=("script", "imu", "camera"), default="camera")
+    q.add_argument(
+        "--source", choices=("script", "imu", "camera"), default="camera", help="operator source (default camera)"
+    )
     q.add_argument("--policy", default="efold-authors", help="policy name or path (default efold-authors)")
     q.add_argument("--sample", type=float, default=5.0, help="seconds of control time between samples (default 5)")
     q.add_argument("--fast", action="store_true", help="no real-time pacing")
