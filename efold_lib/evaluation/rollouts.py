@@ -25,6 +25,9 @@ from efold_lib.common import DT, SUCCESS_THRESHOLDS, VALIDATION_SEED
 from efold_lib.env import EfoldBlockEnv, make_env
 from efold_lib.goals import validation_goals
 
+LOOSE_RAD, TIGHT_RAD = SUCCESS_THRESHOLDS
+"""The two success thresholds (rad): upstream's 0.1 and the dense reward's 0.05."""
+
 __all__ = ["Rollout", "StandardResult", "ValidationResult", "rollout", "sequential_validation", "standard_episodes"]
 
 
@@ -106,8 +109,8 @@ def sequential_validation(
             env.close()
     achieved = {th: float(np.mean(np.nan_to_num(errors, nan=np.inf) < th)) for th in SUCCESS_THRESHOLDS}
     return ValidationResult(
-        success_01=achieved[0.1],
-        success_005=achieved[0.05],
+        success_01=achieved[LOOSE_RAD],
+        success_005=achieved[TIGHT_RAD],
         drops=drops,
         diverged=diverged,
         n_trials=n_trials,
@@ -140,7 +143,7 @@ def standard_episodes(
                 if terminated or truncated:
                     break
             drops += bool(info.get("dropped", False))
-            successes += (not info.get("dropped", False)) and info["rotation_error"] < 0.1
+            successes += (not info.get("dropped", False)) and info["rotation_error"] < LOOSE_RAD
             finals.append(float(info.get("rotation_error", np.nan)))
             dropped.append(bool(info.get("dropped", False)))
     finally:
@@ -153,7 +156,7 @@ def standard_episodes(
         drops=drops,
         n_episodes=n_episodes,
         env_steps=steps,
-        success_005=float(np.mean(ok & (err < 0.05))) if n_episodes else float("nan"),
+        success_005=float(np.mean(ok & (err < TIGHT_RAD))) if n_episodes else float("nan"),
         final_errors=finals,
         dropped=dropped,
     )
