@@ -108,8 +108,8 @@ def _load(policy: str) -> None:
 
 
 def _cmd_pong(args: argparse.Namespace) -> int:
-    from efold_lib.pong.match import play_games
     from efold_lib.cli import emit_json, summary_stream
+    from efold_lib.pong.match import play_games
 
     cfg, js = _config(args)
     if args.control == "telemanipulated":

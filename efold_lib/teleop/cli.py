@@ -78,9 +78,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_teleop(args: argparse.Namespace) -> int:
-    from efold_lib.cli import CliError
+    from efold_lib.cli import CliError, emit_json, summary_stream
     from efold_lib.policies import PolicyLoadError, load_policy
-    from efold_lib.cli import emit_json, summary_stream
     from efold_lib.teleop.measure import run_session
     from efold_lib.teleop.safety import SafetyLayer
     from efold_lib.teleop.sources import SourceError

@@ -27,7 +27,6 @@ source                 what
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
