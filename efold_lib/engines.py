@@ -1,5 +1,5 @@
 """Where sweeps run: a Ray session shared by training sweeps (:func:`efold_lib.train.sweep`) and evaluation
-trials (:func:`efold_lib.evaluate.run_trials`) when they are given ``engine="ray"``."""
+trials (:func:`efold_lib.evaluation.parallel.run_trials`) when they are given ``engine="ray"``."""
 
 from __future__ import annotations
 

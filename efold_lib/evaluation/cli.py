@@ -32,6 +32,7 @@ from efold_lib.evaluation.selection import (
     screen_policies,
 )
 from efold_lib.evaluation.trials import DEFAULT_SEED, DEFAULT_TRIALS, PROTOCOLS
+from efold_lib.paper import load_paper_tables
 from efold_lib.paths import RESULTS_DIR
 
 __all__ = ["add_cli_commands"]
@@ -177,6 +178,10 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     names = args.policies or available_table_policies()
     for name in names:
         load_policy_arg(name)
+    try:
+        load_paper_tables()  # a broken paper file fails here, before the trials run, not after
+    except ValueError as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
     trials = int_arg(args.trials, "--trials", 1)
     seed = int_arg(args.seed, "--seed", 0)
     workers = int_arg(args.workers, "--workers", 1)
