@@ -11,7 +11,8 @@ Checks:
 * 05: after Run All the app is on screen and idle; Start, then the operator slider moved by keyboard changes the
   status's block angle and the hand image within 3 s; Reset stops the loop; with the browser webcam as the source
   the block is within 0.2 rad of the marker's angle 3 s after the camera streams.
-* 06: after Run All, New game and Start move the ball and update the score line.
+* 06: after Run All, New game and Start move the ball and update the score line; in a browser that refuses the
+  camera, picking the browser webcam gives a status line that says so, and HOLD.
 
 The view's update rate and the browser camera's frame rate are printed, not asserted. Screenshots of every step
 go to ``EFOLD_BROWSER_SHOTS`` (default ``<tmp>/efold-browser-test``); a failure names its step. Without
@@ -254,9 +255,13 @@ def lab_and_browser():
             if hasattr(os, "geteuid") and os.geteuid() == 0:
                 args.append("--no-sandbox")  # Chromium refuses to run as root with its sandbox
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
+            # a second browser with a camera but no permission to use it: getUserMedia is refused
+            refusing = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                          args=[a for a in args if "fake-ui" not in a])
             try:
-                yield lab, browser
+                yield lab, browser, refusing
             finally:
+                refusing.close()
                 browser.close()
     finally:
         lab.stop()
@@ -265,7 +270,7 @@ def lab_and_browser():
 
 
 def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
-    lab, browser = lab_and_browser
+    lab, browser, _ = lab_and_browser
     page = browser.new_page(viewport={"width": 1500, "height": 1000})
     step = Steps(page, "05")
     with step("open and Run All"):
@@ -327,8 +332,8 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
 
 
 def test_notebook_06_pong_in_a_real_browser(lab_and_browser):
-    lab, browser = lab_and_browser
-    page = browser.new_page(viewport={"width": 1500, "height": 1000})
+    lab, _, refusing = lab_and_browser  # this browser refuses the camera
+    page = refusing.new_page(viewport={"width": 1500, "height": 1000})
     step = Steps(page, "06")
     with step("open and Run All"):
         _run_all(page, lab, "06_pong.ipynb")
@@ -350,5 +355,12 @@ def test_notebook_06_pong_in_a_real_browser(lab_and_browser):
         assert moved > 5.0, f"the ball moved {moved:.1f} px in 0.6 s"
         assert score.inner_text() != score0 and not re.search(r"t 0\.0 s", score.inner_text())
         print(f"\nPong: ball moved {moved:.0f} px in 0.6 s; score line {' '.join(score.inner_text().split())!r}")
+    with step("the browser refuses the camera: a clear status line and HOLD, no traceback"):
+        page.locator(".efold-source select").first.select_option(label="browser webcam + printed marker")
+        _until(lambda: "permission refused" in _status(page) and "HOLD" in _status(page), 5,
+               "the status line does not say that the camera was refused, with HOLD")
+        tracebacks = page.locator(".jp-OutputArea-output", has_text="Traceback").count()
+        assert tracebacks == 0, f"{tracebacks} output(s) with a traceback"
+        print(f"camera refused: {_status(page)[:160]}")
     page.close()
     lab.shutdown_kernels()
