@@ -243,6 +243,8 @@ def lab_and_browser():
     from playwright.sync_api import sync_playwright
 
     SHOTS.mkdir(parents=True, exist_ok=True)
+    for old in [*SHOTS.glob("0[56]-*.png"), *SHOTS.glob("FAILED-*.png")]:  # this test's screenshots of a last run
+        old.unlink()
     base = Path(tempfile.mkdtemp(prefix="efold-lab-"))
     video = base / "marker.y4m"
     write_marker_video(video)
