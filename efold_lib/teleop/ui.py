@@ -49,6 +49,7 @@ from efold_lib.teleop.sources import (
     DeviceSource,
     SensorSource,
     SliderSource,
+    finite_number,
     make_camera_sensor,
     make_device_sensor,
     make_imu_sensor,
@@ -511,7 +512,10 @@ class TeleopApp:
     def _view(self, rec: StepRecord, loop: TeleopLoop) -> None:
         self._steps_since_start += 1
         if not rec.estop:
-            self.chart.append(rec.goal, rec.angle, rec.hold, rec.true_angle)
+            operator = rec.true_angle  # known for the slider and the simulated sensors
+            if operator is None and rec.fresh:  # a real camera: its reading is all we know of the operator
+                operator = finite_number(rec.raw)
+            self.chart.append(rec.goal, rec.angle, rec.hold, operator)
         self._last_reading = (rec.fresh, rec.stale)
         # a frame only when it ends at most view_slack_s after this step's deadline (the control loop comes first:
         # the schedule catches up on the next steps), but at least 4 frames per second
