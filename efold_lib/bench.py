@@ -202,13 +202,42 @@ def m_policy(seconds: float) -> dict[str, Any]:
 
 
 TRAIN_RECIPES: dict[str, dict[str, Any]] = {
-    "ddpg": {"algo": "ddpg"},
+    "ddpg": {"algo": "ddpg", "compile": False},
+    "ddpg_compiled": {"algo": "ddpg", "compile": True},
+    "ddpg_compiled_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16"},
     "ddpg_1to1": {"algo": "ddpg", "gradient_steps_per_cycle": 200},
     "tqc": {"algo": "tqc"},
     "sac": {"algo": "sac"},
 }
-"""Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes), DDPG with SB3's default ratio
-of one gradient step per env step, and the stronger recipes of :mod:`efold_lib.train`."""
+"""Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes) on the eager fp32 learner (the
+path before the compiled one), on the compiled fp32 and compiled bf16 learners (:mod:`efold_lib.learner`), DDPG
+with SB3's default ratio of one gradient step per env step, and the stronger recipes of :mod:`efold_lib.train`."""
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "eager": {"compile": False},
+    "compiled": {"compile": True},
+    "compiled_bf16": {"compile": True, "precision": "bf16"},
+    "twocore": {"compile": True, "threads": 2, "overlap": True},
+}
+"""Epoch profiles (:func:`efold_lib.profiling.profile_epoch`) of the paper's recipe: the eager learner (before), the
+compiled fp32 and bf16 learners, and one run using both cores (two torch threads, the validation overlapped in the
+second process)."""
+
+
+def _m_profile(name: str, seconds: float) -> dict[str, Any]:
+    from efold_lib.profiling import profile_epoch
+    from efold_lib.train import TrainConfig
+
+    kw = dict(PROFILES[name])
+    overlap = kw.pop("overlap", False)
+    full = seconds >= 20  # a full-length bench profiles a whole epoch; --quick a fifth of one
+    cycles, trials = (50, 50) if full else (10, 10)
+    cfg = TrainConfig(reward="sparse", seed=0, cycles_per_epoch=cycles, val_trials=trials,
+                      val_standard_episodes=trials, **kw)
+    out = profile_epoch(cfg, overlap_validation=overlap)
+    out["cycles"] = cycles
+    out["scale_to_epoch"] = 50 / cycles
+    return out
 
 
 def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
@@ -303,13 +332,16 @@ MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
     "policy": m_policy,
     "rollout_action": m_rollout_action,
     **{f"train_{r}": (lambda s, r=r: _m_train(r, s)) for r in TRAIN_RECIPES},
+    **{f"train_profile_{p}": (lambda s, p=p: _m_profile(p, s)) for p in PROFILES},
     **{f"teleop_{k}": (lambda s, k=k: _m_teleop(k, False, s)) for k in ("script", "imu", "camera")},
     **{f"teleop_{k}_render": (lambda s, k=k: _m_teleop(k, True, s)) for k in ("script", "camera")},
 }
 """Every measurement, by name: a function of its time budget (s) returning a dict."""
 
 BUDGET_S: dict[str, float] = {"physics": 3, "physics_nstep": 3, "env_step": 3, "upstream_env_step": 3, "reward": 2,
-                              "policy": 4, "rollout_action": 3, "train_ddpg": 20, "train_ddpg_1to1": 20, "train_tqc": 20, "train_sac": 20,
+                              "policy": 4, "rollout_action": 3, "train_ddpg": 20, "train_ddpg_compiled": 20,
+                              "train_ddpg_compiled_bf16": 20, "train_ddpg_1to1": 20,
+                              **{f"train_profile_{p}": 100 for p in PROFILES}, "train_tqc": 20, "train_sac": 20,
                               "teleop_script": 5, "teleop_imu": 5, "teleop_camera": 5, "teleop_script_render": 5,
                               "teleop_camera_render": 5}
 """Seconds of timing per measurement in a full run (``--quick``: a fifth)."""
@@ -394,6 +426,15 @@ def ratios(results: dict[str, Any]) -> dict[str, float]:
            "physics_nstep_speedup": get("physics_nstep", "steps_per_s") / phys}
     for r in TRAIN_RECIPES:
         out[f"train_{r}_vs_env"] = get(f"train_{r}", "env_steps_per_s") / env
+    base = results.get("train_profile_eager", {})
+    for p in PROFILES:
+        prof = results.get(f"train_profile_{p}", {})
+        if "train_s" not in prof:
+            continue
+        out[f"profile_{p}_env_steps_per_s_vs_env"] = prof["env_steps"] / prof["train_s"] / env
+        if "train_cpu_s" in base:
+            out[f"profile_{p}_train_core_s_vs_eager"] = prof["train_cpu_s"] / base["train_cpu_s"]
+            out[f"profile_{p}_epoch_core_s_vs_eager"] = prof["epoch_cpu_s"] / base["epoch_cpu_s"]
     return out
 
 
@@ -440,6 +481,22 @@ def bench_markdown(res: dict[str, Any]) -> str:
         row(n, f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
                f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
                f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate")
+    for p in PROFILES:
+        n, x = f"train_profile_{p}", r.get(f"train_profile_{p}", {})
+        if "train_s" not in x:
+            continue
+        k = x["scale_to_epoch"]
+        text = (f"{x['learner']}: one epoch ({x['cycles']} cycles, {x['env_steps']:,} env steps, "
+                f"{x['gradient_steps']:,} gradient steps): training {x['train_s']:.1f} s wall / {x['train_cpu_s']:.1f} "
+                f"core-s, validated epoch {x['epoch_s']:.1f} s / {x['epoch_cpu_s']:.1f} core-s; per 10,000-step epoch "
+                f"{x['train_cpu_s'] * k:.1f} core-s training; {100 * rt.get(f'profile_{p}_env_steps_per_s_vs_env', math.nan):.1f}"
+                f" % of the bare env's rate while learning")
+        if p != "eager" and f"profile_{p}_train_core_s_vs_eager" in rt:
+            text += (f"; core-s vs eager: training {rt[f'profile_{p}_train_core_s_vs_eager']:.2f}x, validated epoch "
+                     f"{rt[f'profile_{p}_epoch_core_s_vs_eager']:.2f}x")
+        if x.get("overlapped_validation_s"):
+            text += f"; validation overlapped in the second process, done {x['overlapped_validation_s']:.1f} s after the epoch's start"
+        row(n, text)
     for n in MEASUREMENTS:
         if n.startswith("teleop_"):
             x = r.get(n, {})
@@ -447,6 +504,12 @@ def bench_markdown(res: dict[str, Any]) -> str:
             row(n, f"compute p50 {val(n, 'compute_ms_p50'):.2f} / p99 {val(n, 'compute_ms_p99'):.2f} ms, whole "
                    f"step p50 {val(n, 'step_ms_p50'):.2f} / p99 {val(n, 'step_ms_p99'):.2f} ms, "
                    f"{x.get('overruns_40ms', 'n/a')} steps over 40 ms{extra}")
+    profiles = {p: r[f"train_profile_{p}"] for p in PROFILES if "parts" in r.get(f"train_profile_{p}", {})}
+    if profiles:
+        from efold_lib.profiling import profile_markdown
+
+        lines += ["", "Where one epoch's time goes (wall-clock seconds and % of the epoch; `rollout_other` is SB3's loop, "
+                  "the exploration noise and the input normaliser):", "", profile_markdown(profiles)]
     return "\n".join(lines) + "\n"
 
 

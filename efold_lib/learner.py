@@ -55,13 +55,13 @@ def cpu_bf16_units(cpuinfo: str | Path = "/proc/cpuinfo") -> bool:
         return False
 
 
-def resolve_precision(requested: str, supported: Callable[[], bool] = cpu_bf16_units,
+def resolve_precision(requested: str, supported: Callable[[], bool] | None = None,
                       log: Callable[[str], None] = print) -> str:
     """The precision a run will use: ``requested``, or ``fp32`` (with one line through ``log``) when ``bf16`` is
     asked for on a CPU without bf16 matrix units. Raises ``ValueError`` for an unknown precision."""
     if requested not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {requested!r}")
-    if requested == "bf16" and not supported():
+    if requested == "bf16" and not (supported or cpu_bf16_units)():
         log("note: this CPU has no bf16 matrix units (amx_bf16 / avx512_bf16); the learner runs in fp32")
         return "fp32"
     return requested

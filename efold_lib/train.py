@@ -269,6 +269,10 @@ class TrainConfig:
         if not (isinstance(self.action_l2, (int, float)) and not isinstance(self.action_l2, bool)
                 and math.isfinite(self.action_l2) and self.action_l2 >= 0):
             raise ValueError(f"action_l2 must be a finite number >= 0, got {self.action_l2!r}")
+        for name in ("learning_rate", "gamma", "polyak"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         for name in ("compile", "async_validation"):

@@ -142,6 +142,8 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
             raise CliError("--human-fraction needs --goals mixed")
         if args.goals == "upstream" and "human_max_speed" in out:
             raise CliError("--human-max-speed needs --goals human or mixed (upstream's goal does not move)")
+    if args.recipe is None and "human_fraction" in out and args.goals != "mixed":
+        raise CliError("--human-fraction needs --goals mixed")
     if "val_trials" in out and "val_standard_episodes" not in out:
         out["val_standard_episodes"] = out["val_trials"]
     return out

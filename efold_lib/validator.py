@@ -106,7 +106,12 @@ class AsyncValidator:
 
     def _start(self, job: _Job) -> None:
         job.tries += 1
-        job.future = self._executor().submit(validate_policy_dir, job.policy_dir, *self.args)
+        try:
+            job.future = self._executor().submit(validate_policy_dir, job.policy_dir, *self.args)
+        except BrokenProcessPool:  # the worker died before this job: not its try; a fresh worker takes every job
+            job.tries -= 1
+            job.future = None
+            self._restart("BrokenProcessPool")
 
     def _restart(self, reason: str) -> None:
         """The worker died: a fresh one, and every unfinished job resubmitted (or given up after max_tries)."""
@@ -116,6 +121,9 @@ class AsyncValidator:
         self._pool = None
         for job in self._jobs:
             if job.result is not None:
+                continue
+            if job.future is None:  # never reached the dead worker
+                self._start(job)
                 continue
             if job.future is not None and job.future.done() and job.future.exception() is None:
                 job.result = job.future.result()

@@ -92,3 +92,22 @@ def test_soak_counts_a_drop_resets_and_goes_on():
     assert res["steps"] < 300 + 1 and len(res["samples"]) == 12
     stop = bench.soak(12.0, source="script", policy=_Dropper(), realtime=False, sample_s=1.0, reset_on_drop=False)
     assert stop["drops"] == 0 and stop["dropped"] and stop["steps"] < 150 and "drop" in stop["stopped_reason"]
+
+
+def test_epoch_profile_accounts_for_the_whole_epoch():
+    from efold_lib.profiling import PARTS, profile_epoch, profile_markdown
+    from efold_lib.train import TrainConfig
+
+    cfg = TrainConfig(reward="sparse", cycles_per_epoch=2, val_trials=2, val_standard_episodes=2, compile=False,
+                      learning_starts=200, buffer_size=5_000)
+    prof = profile_epoch(cfg)
+    parts = prof["parts"]
+    assert prof["env_steps"] == 2 * 2 * 100 and prof["gradient_steps"] == 2 * 40
+    assert parts["env_step"]["calls"] == 400 and parts["her_sample"]["calls"] == 80
+    assert parts["target_update"]["calls"] == 2 * 2  # critic and actor, once per cycle
+    assert all(parts[p]["s"] > 0 for p in PARTS if p != "rollout_other")
+    assert sum(parts[p]["s"] for p in PARTS) == pytest.approx(prof["epoch_s"], rel=1e-6)
+    assert sum(parts[p]["pct"] for p in PARTS) == pytest.approx(100.0)
+    assert prof["learner"] == "eager-fp32"
+    table = profile_markdown({"eager": prof})
+    assert all(f"| {p} |" in table for p in PARTS)
