@@ -68,7 +68,7 @@ def resolve_precision(requested: str, supported: Callable[[], bool] | None = Non
 
 
 def _import_parent() -> type:
-    from efold_lib.train import EfoldDDPG
+    from efold_lib.training.extensions import EfoldDDPG
 
     return EfoldDDPG
 

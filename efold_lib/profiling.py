@@ -57,6 +57,7 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
     import torch
 
     import efold_lib.train as tr
+    import efold_lib.training.extensions as ext
     from efold_lib.env import make_env
     from efold_lib.validator import validation_numbers
 
@@ -73,7 +74,7 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
     buf.sample = timer.wrap("her_sample", buf.sample)
     real_polyak = sb3_utils.polyak_update
     timed_polyak = timer.wrap("target_update", real_polyak)
-    sb3_utils.polyak_update, tr.polyak_update = timed_polyak, timed_polyak
+    sb3_utils.polyak_update, ext.polyak_update = timed_polyak, timed_polyak
     real_train = model.train
     grad_wall = [0.0, 0.0]
 
@@ -135,7 +136,7 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
         label = tr.learner_label(model)
         env_steps, grad_steps = model.num_timesteps - n0, model._n_updates - g0
     finally:
-        sb3_utils.polyak_update, tr.polyak_update = real_polyak, real_polyak
+        sb3_utils.polyak_update, ext.polyak_update = real_polyak, real_polyak
         venv.close()
     epoch_s = max(train_s, overlapped_s) + timer.wall["validation"] + timer.wall["checkpoint"]
     epoch_cpu = train_cpu + timer.cpu["validation"] + timer.cpu["checkpoint"]

@@ -25,7 +25,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from efold_lib.cli import CliError, finite_float, int_at_least
+from efold_lib.cli import CliError, finite_float, int_at_least, positive_float
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "reward": ("dense", "sparse"),
@@ -106,7 +106,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="local process pool (default) or Ray tasks (pip install ray; docs/scaling.md)")
     p.add_argument("--ray-address", default=None, help="join this Ray cluster ('auto', 'ray://HEAD:10001')")
-    p.add_argument("--max-minutes", type=finite_float, default=None,
+    p.add_argument("--max-minutes", type=positive_float, default=None,
                    help="stop cleanly after the epoch that crosses this budget")
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
     p.add_argument("--snapshot", action="store_true",

@@ -322,7 +322,7 @@ def test_a_crash_while_writing_leaves_the_old_checkpoint_intact(two_checkpoints,
     cfg = T.TrainConfig.from_json(__import__("json").loads(payload["config"]))
     venv = T.make_vec_env(cfg)
     model = T.build_model(cfg, venv)
-    monkeypatch.setattr(T.th, "save", crash)
+    monkeypatch.setattr(__import__("torch"), "save", crash)
     with pytest.raises(OSError, match="disk full"):
         T.save_checkpoint(run, model, venv, cfg, {"epoch": 9, "env_steps": 0})
     venv.close()

@@ -719,10 +719,11 @@ def test_numpy_rollout_actor_gives_the_torch_actions():
 
 def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
     import efold_lib.train as tr
+    import efold_lib.training.sweeps as sweeps
     from efold_lib.policies import load_policy
 
-    monkeypatch.setattr(tr, "POLICIES_DIR", tmp_path / "policies")
-    monkeypatch.setattr(tr, "TRAINING_DIR", tmp_path / "training")
+    monkeypatch.setattr(sweeps, "POLICIES_DIR", tmp_path / "policies")
+    monkeypatch.setattr(sweeps, "TRAINING_DIR", tmp_path / "training")
     (tmp_path / "policies").mkdir()
     run = tmp_path / "run"
     train(TrainConfig(**{**TINY, "epochs": 1, "reward": "sparse"}), run, progress=False)
