@@ -165,8 +165,12 @@ def m_reward(seconds: float) -> dict[str, Any]:
     vec, _ = _rate(lambda: u.compute_reward(ach, des, infos), seconds / 2)
     loop, _ = _rate(lambda: [u.compute_reward(ach[i], des[i], {}) for i in range(256)], seconds / 2, min_calls=5)
     env.close()
-    return {"batch": 256, "vectorised_us_per_batch": 1e6 / vec, "per_sample_loop_us_per_batch": 1e6 / loop,
-            "speedup": vec / loop}
+    return {
+        "batch": 256,
+        "vectorised_us_per_batch": 1e6 / vec,
+        "per_sample_loop_us_per_batch": 1e6 / loop,
+        "speedup": vec / loop,
+    }
 
 
 def m_policy(seconds: float) -> dict[str, Any]:
@@ -232,8 +236,9 @@ def _m_profile(name: str, seconds: float) -> dict[str, Any]:
     overlap = kw.pop("overlap", False)
     full = seconds >= 20  # a full-length bench profiles a whole epoch; --quick a fifth of one
     cycles, trials = (50, 50) if full else (10, 10)
-    cfg = TrainConfig(reward="sparse", seed=0, cycles_per_epoch=cycles, val_trials=trials,
-                      val_standard_episodes=trials, **kw)
+    cfg = TrainConfig(
+        reward="sparse", seed=0, cycles_per_epoch=cycles, val_trials=trials, val_standard_episodes=trials, **kw
+    )
     out = profile_epoch(cfg, overlap_validation=overlap)
     out["cycles"] = cycles
     out["scale_to_epoch"] = 50 / cycles
@@ -256,9 +261,13 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
     dt = time.perf_counter() - t0
     venv.close()
     env_sps = (model.num_timesteps - n0) / dt
-    return {"env_steps": int(model.num_timesteps - n0), "seconds": dt, "env_steps_per_s": env_sps,
-            "gradient_steps_per_s": (model._n_updates - g0) / dt,
-            "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, model.num_timesteps - n0)}
+    return {
+        "env_steps": int(model.num_timesteps - n0),
+        "seconds": dt,
+        "env_steps_per_s": env_sps,
+        "gradient_steps_per_s": (model._n_updates - g0) / dt,
+        "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, model.num_timesteps - n0),
+    }
 
 
 def m_rollout_action(seconds: float) -> dict[str, Any]:
@@ -277,8 +286,12 @@ def m_rollout_action(seconds: float) -> dict[str, Any]:
     numpy_rate, _ = _rate(lambda: model.predict(obs), seconds / 2)
     diff = float(np.max(np.abs(model.predict(obs)[0] - DDPG.predict(model, obs)[0])))
     venv.close()
-    return {"torch_us": 1e6 / torch_rate, "numpy_us": 1e6 / numpy_rate, "speedup": numpy_rate / torch_rate,
-            "max_abs_diff": diff}
+    return {
+        "torch_us": 1e6 / torch_rate,
+        "numpy_us": 1e6 / numpy_rate,
+        "speedup": numpy_rate / torch_rate,
+        "max_abs_diff": diff,
+    }
 
 
 def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
@@ -315,9 +328,15 @@ def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
     tot = np.array(total_ms)
     loop.close()
     env.close()
-    out = {"steps": int(n), "compute_ms_p50": _pct(c, 50), "compute_ms_p99": _pct(c, 99),
-           "sensor_ms_p50": _pct(s, 50), "step_ms_p50": _pct(tot, 50), "step_ms_p99": _pct(tot, 99),
-           "overruns_40ms": int(np.count_nonzero(tot > 40.0))}
+    out = {
+        "steps": int(n),
+        "compute_ms_p50": _pct(c, 50),
+        "compute_ms_p99": _pct(c, 99),
+        "sensor_ms_p50": _pct(s, 50),
+        "step_ms_p50": _pct(tot, 50),
+        "step_ms_p99": _pct(tot, 99),
+        "overruns_40ms": int(np.count_nonzero(tot > 40.0)),
+    }
     if render:
         out["render_error"] = render_error
     return out
@@ -338,12 +357,27 @@ MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
 }
 """Every measurement, by name: a function of its time budget (s) returning a dict."""
 
-BUDGET_S: dict[str, float] = {"physics": 3, "physics_nstep": 3, "env_step": 3, "upstream_env_step": 3, "reward": 2,
-                              "policy": 4, "rollout_action": 3, "train_ddpg": 20, "train_ddpg_compiled": 20,
-                              "train_ddpg_compiled_bf16": 20, "train_ddpg_1to1": 20,
-                              **{f"train_profile_{p}": 100 for p in PROFILES}, "train_tqc": 20, "train_sac": 20,
-                              "teleop_script": 5, "teleop_imu": 5, "teleop_camera": 5, "teleop_script_render": 5,
-                              "teleop_camera_render": 5}
+BUDGET_S: dict[str, float] = {
+    "physics": 3,
+    "physics_nstep": 3,
+    "env_step": 3,
+    "upstream_env_step": 3,
+    "reward": 2,
+    "policy": 4,
+    "rollout_action": 3,
+    "train_ddpg": 20,
+    "train_ddpg_compiled": 20,
+    "train_ddpg_compiled_bf16": 20,
+    "train_ddpg_1to1": 20,
+    **{f"train_profile_{p}": 100 for p in PROFILES},
+    "train_tqc": 20,
+    "train_sac": 20,
+    "teleop_script": 5,
+    "teleop_imu": 5,
+    "teleop_camera": 5,
+    "teleop_script_render": 5,
+    "teleop_camera_render": 5,
+}
 """Seconds of timing per measurement in a full run (``--quick``: a fifth)."""
 
 
@@ -361,8 +395,14 @@ def _machine() -> dict[str, Any]:
     import mujoco
     import torch
 
-    info = {"platform": platform.platform(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
+    info = {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "mujoco": mujoco.__version__,
+        "torch": torch.__version__,
+    }
     try:
         with open("/proc/cpuinfo") as f:
             names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
@@ -376,8 +416,9 @@ def _machine() -> dict[str, Any]:
     return info
 
 
-def run_bench(quick: bool = False, only: list[str] | None = None, progress: Callable[[str], None] | None = None
-              ) -> dict[str, Any]:
+def run_bench(
+    quick: bool = False, only: list[str] | None = None, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
     """Run the measurements (all, or ``only``), each in a fresh ``spawn`` process, one after the other."""
     names = list(MEASUREMENTS) if not only else list(only)
     unknown = [n for n in names if n not in MEASUREMENTS]
@@ -400,14 +441,23 @@ def run_bench(quick: bool = False, only: list[str] | None = None, progress: Call
         machine["loadavg_end"] = os.getloadavg()
     except OSError:  # pragma: no cover
         pass
-    out = {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": bool(quick),
-           "machine": machine, "results": results, "ratios": ratios(results), "elapsed_s": time.time() - t0}
+    out = {
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "quick": bool(quick),
+        "machine": machine,
+        "results": results,
+        "ratios": ratios(results),
+        "elapsed_s": time.time() - t0,
+    }
     return out
 
 
 def _short(r: dict[str, Any]) -> str:
-    keys = [k for k in ("steps_per_s", "env_steps_per_s", "compute_ms_p99", "step_ms_p99", "speedup", "peak_rss_mb")
-            if k in r]
+    keys = [
+        k
+        for k in ("steps_per_s", "env_steps_per_s", "compute_ms_p99", "step_ms_p99", "speedup", "peak_rss_mb")
+        if k in r
+    ]
     if "error" in r:
         return r["error"]
     return ", ".join(f"{k} {r[k]:.3g}" for k in keys) if keys else json.dumps(r)[:120]
@@ -415,15 +465,18 @@ def _short(r: dict[str, Any]) -> str:
 
 def ratios(results: dict[str, Any]) -> dict[str, float]:
     """The ratios that hold on a noisy machine (each from numbers of the same run)."""
+
     def get(name: str, key: str) -> float:
         v = results.get(name, {}).get(key)
         return float(v) if isinstance(v, (int, float)) else math.nan
 
     phys = get("physics", "steps_per_s")
     env = get("env_step", "steps_per_s")
-    out = {"env_step_vs_physics": phys / env,  # >1: the env's Python costs on top of the physics
-           "upstream_env_step_vs_ours": env / get("upstream_env_step", "steps_per_s"),
-           "physics_nstep_speedup": get("physics_nstep", "steps_per_s") / phys}
+    out = {
+        "env_step_vs_physics": phys / env,  # >1: the env's Python costs on top of the physics
+        "upstream_env_step_vs_ours": env / get("upstream_env_step", "steps_per_s"),
+        "physics_nstep_speedup": get("physics_nstep", "steps_per_s") / phys,
+    }
     for r in TRAIN_RECIPES:
         out[f"train_{r}_vs_env"] = get(f"train_{r}", "env_steps_per_s") / env
     base = results.get("train_profile_eager", {})
@@ -443,10 +496,14 @@ def bench_markdown(res: dict[str, Any]) -> str:
     m = res["machine"]
     r = res["results"]
     rt = res["ratios"]
-    lines = [f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {m.get('cpu')} "
-             f"({m.get('cpus')} CPUs), Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
-             f"{res['created']}; load average at the start {m.get('loadavg_start')}.", "",
-             "| measurement | result | peak RSS (MB) |", "|---|---|---:|"]
+    lines = [
+        f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {m.get('cpu')} "
+        f"({m.get('cpus')} CPUs), Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
+        f"{res['created']}; load average at the start {m.get('loadavg_start')}.",
+        "",
+        "| measurement | result | peak RSS (MB) |",
+        "|---|---|---:|",
+    ]
 
     def row(name: str, text: str) -> None:
         lines.append(f"| {name} | {text} | {r.get(name, {}).get('peak_rss_mb', math.nan):.0f} |")
@@ -455,68 +512,112 @@ def bench_markdown(res: dict[str, Any]) -> str:
         v = r.get(name, {}).get(key)
         return float(v) if isinstance(v, (int, float)) else math.nan
 
-    row("physics", f"{val('physics', 'steps_per_s'):.0f} control steps/s (20 x mj_step, "
-                   f"{val('physics', 'us_per_step'):.0f} us each)")
+    row(
+        "physics",
+        f"{val('physics', 'steps_per_s'):.0f} control steps/s (20 x mj_step, "
+        f"{val('physics', 'us_per_step'):.0f} us each)",
+    )
     row("physics_nstep", f"{val('physics_nstep', 'steps_per_s'):.0f} control steps/s (mj_step nstep=20)")
-    row("env_step", f"{val('env_step', 'steps_per_s'):.0f} steps/s ({val('env_step', 'us_per_step'):.0f} us); "
-                    f"physics / env = {rt['env_step_vs_physics']:.2f}")
-    row("upstream_env_step", f"{val('upstream_env_step', 'steps_per_s'):.0f} steps/s "
-                             f"({val('upstream_env_step', 'us_per_step'):.0f} us): ours is "
-                             f"{rt['upstream_env_step_vs_ours']:.2f}x faster")
-    row("reward", f"vectorised {val('reward', 'vectorised_us_per_batch'):.0f} us per 256-goal batch vs "
-                  f"{val('reward', 'per_sample_loop_us_per_batch'):.0f} us one by one "
-                  f"({val('reward', 'speedup'):.0f}x faster vectorised)")
+    row(
+        "env_step",
+        f"{val('env_step', 'steps_per_s'):.0f} steps/s ({val('env_step', 'us_per_step'):.0f} us); "
+        f"physics / env = {rt['env_step_vs_physics']:.2f}",
+    )
+    row(
+        "upstream_env_step",
+        f"{val('upstream_env_step', 'steps_per_s'):.0f} steps/s "
+        f"({val('upstream_env_step', 'us_per_step'):.0f} us): ours is "
+        f"{rt['upstream_env_step_vs_ours']:.2f}x faster",
+    )
+    row(
+        "reward",
+        f"vectorised {val('reward', 'vectorised_us_per_batch'):.0f} us per 256-goal batch vs "
+        f"{val('reward', 'per_sample_loop_us_per_batch'):.0f} us one by one "
+        f"({val('reward', 'speedup'):.0f}x faster vectorised)",
+    )
     for name, p in r.get("policy", {}).items():
         if isinstance(p, dict) and "numpy_us" in p:
-            lines.append(f"| policy {name}, batch 1 | NumPy {p['numpy_us']:.0f} us, torch {p['torch_us']:.0f} us "
-                         f"(NumPy {p.get('numpy_speedup', math.nan):.1f}x), `act` {p['act_us']:.0f} us | "
-                         f"{r['policy'].get('peak_rss_mb', math.nan):.0f} |")
+            lines.append(
+                f"| policy {name}, batch 1 | NumPy {p['numpy_us']:.0f} us, torch {p['torch_us']:.0f} us "
+                f"(NumPy {p.get('numpy_speedup', math.nan):.1f}x), `act` {p['act_us']:.0f} us | "
+                f"{r['policy'].get('peak_rss_mb', math.nan):.0f} |"
+            )
     ra = r.get("rollout_action", {})
     if "numpy_us" in ra:
-        row("rollout_action", f"training rollout action (DDPG, 1 env): SB3 torch predict {ra['torch_us']:.0f} us, "
-                              f"NumPy actor {ra['numpy_us']:.0f} us ({ra['speedup']:.1f}x; max diff "
-                              f"{ra['max_abs_diff']:.1e})")
+        row(
+            "rollout_action",
+            f"training rollout action (DDPG, 1 env): SB3 torch predict {ra['torch_us']:.0f} us, "
+            f"NumPy actor {ra['numpy_us']:.0f} us ({ra['speedup']:.1f}x; max diff "
+            f"{ra['max_abs_diff']:.1e})",
+        )
     for rec in TRAIN_RECIPES:
         n = f"train_{rec}"
-        row(n, f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
-               f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
-               f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate")
+        row(
+            n,
+            f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
+            f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
+            f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate",
+        )
     for p in PROFILES:
         n, x = f"train_profile_{p}", r.get(f"train_profile_{p}", {})
         if "train_s" not in x:
             continue
         k = x["scale_to_epoch"]
-        text = (f"{x['learner']}: one epoch ({x['cycles']} cycles, {x['env_steps']:,} env steps, "
-                f"{x['gradient_steps']:,} gradient steps): training {x['train_s']:.1f} s wall / {x['train_cpu_s']:.1f} "
-                f"core-s, validated epoch {x['epoch_s']:.1f} s / {x['epoch_cpu_s']:.1f} core-s; per 10,000-step epoch "
-                f"{x['train_cpu_s'] * k:.1f} core-s training; {100 * rt.get(f'profile_{p}_env_steps_per_s_vs_env', math.nan):.1f}"
-                f" % of the bare env's rate while learning")
+        text = (
+            f"{x['learner']}: one epoch ({x['cycles']} cycles, {x['env_steps']:,} env steps, "
+            f"{x['gradient_steps']:,} gradient steps): training {x['train_s']:.1f} s wall / {x['train_cpu_s']:.1f} "
+            f"core-s, validated epoch {x['epoch_s']:.1f} s / {x['epoch_cpu_s']:.1f} core-s; per 10,000-step epoch "
+            f"{x['train_cpu_s'] * k:.1f} core-s training; "
+            f"{100 * rt.get(f'profile_{p}_env_steps_per_s_vs_env', math.nan):.1f}"
+            f" % of the bare env's rate while learning"
+        )
         if p != "eager" and f"profile_{p}_train_core_s_vs_eager" in rt:
-            text += (f"; core-s vs eager: training {rt[f'profile_{p}_train_core_s_vs_eager']:.2f}x, validated epoch "
-                     f"{rt[f'profile_{p}_epoch_core_s_vs_eager']:.2f}x")
+            text += (
+                f"; core-s vs eager: training {rt[f'profile_{p}_train_core_s_vs_eager']:.2f}x, validated epoch "
+                f"{rt[f'profile_{p}_epoch_core_s_vs_eager']:.2f}x"
+            )
         if x.get("overlapped_validation_s"):
-            text += f"; validation overlapped in the second process, done {x['overlapped_validation_s']:.1f} s after the epoch's start"
+            text += (
+                f"; validation overlapped in the second process, done {x['overlapped_validation_s']:.1f} s "
+                "after the epoch's start"
+            )
         row(n, text)
     for n in MEASUREMENTS:
         if n.startswith("teleop_"):
             x = r.get(n, {})
             extra = f"; render error: {x['render_error']}" if x.get("render_error") else ""
-            row(n, f"compute p50 {val(n, 'compute_ms_p50'):.2f} / p99 {val(n, 'compute_ms_p99'):.2f} ms, whole "
-                   f"step p50 {val(n, 'step_ms_p50'):.2f} / p99 {val(n, 'step_ms_p99'):.2f} ms, "
-                   f"{x.get('overruns_40ms', 'n/a')} steps over 40 ms{extra}")
+            row(
+                n,
+                f"compute p50 {val(n, 'compute_ms_p50'):.2f} / p99 {val(n, 'compute_ms_p99'):.2f} ms, whole "
+                f"step p50 {val(n, 'step_ms_p50'):.2f} / p99 {val(n, 'step_ms_p99'):.2f} ms, "
+                f"{x.get('overruns_40ms', 'n/a')} steps over 40 ms{extra}",
+            )
     profiles = {p: r[f"train_profile_{p}"] for p in PROFILES if "parts" in r.get(f"train_profile_{p}", {})}
     if profiles:
         from efold_lib.profiling import profile_markdown
 
-        lines += ["", "Where one epoch's time goes (wall-clock seconds and % of the epoch; `rollout_other` is SB3's loop, "
-                  "the exploration noise and the input normaliser):", "", profile_markdown(profiles)]
+        lines += [
+            "",
+            "Where one epoch's time goes (wall-clock seconds and % of the epoch; `rollout_other` is SB3's loop, "
+            "the exploration noise and the input normaliser):",
+            "",
+            profile_markdown(profiles),
+        ]
     return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------- soak
-def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-authors", realtime: bool = True,
-         sample_s: float = 5.0, seed: int = 0, max_records: int | None = 15_000, reset_on_drop: bool = True,
-         progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def soak(
+    seconds: float = 1800.0,
+    source: str = "camera",
+    policy: Any = "efold-authors",
+    realtime: bool = True,
+    sample_s: float = 5.0,
+    seed: int = 0,
+    max_records: int | None = 15_000,
+    reset_on_drop: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """A long headless teleoperation run with the stand-in operator: memory and loop timing over time.
 
     Every ``sample_s`` of control time it records the resident memory (MB) and the compute p50/p99 of the
@@ -553,11 +654,19 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-a
         k0 = loop.k
         loop.run(per * DT, realtime=realtime)
         n = loop.k - k0
-        c = np.array([r.compute_ms for r in loop.records[len(loop.records) - n:]]) if n else np.zeros(0)
+        c = np.array([r.compute_ms for r in loop.records[len(loop.records) - n :]]) if n else np.zeros(0)
         compute.extend(c)
         done += n
-        samples.append({"t": done * DT, "wall_s": time.perf_counter() - t_start, "rss_mb": rss_mb(),
-                        "p50": _pct(c, 50), "p99": _pct(c, 99), "overruns": int(np.count_nonzero(c > 40.0))})
+        samples.append(
+            {
+                "t": done * DT,
+                "wall_s": time.perf_counter() - t_start,
+                "rss_mb": rss_mb(),
+                "p50": _pct(c, 50),
+                "p99": _pct(c, 99),
+                "overruns": int(np.count_nonzero(c > 40.0)),
+            }
+        )
         if not loop.running and loop.stopped_reason:
             if not (reset_on_drop and "drop" in loop.stopped_reason):
                 break
@@ -566,8 +675,10 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-a
             loop.reset(seed=seed + drops)
         if progress is not None and (i + 1) % max(1, n_samples // 20) == 0:
             s = samples[-1]
-            progress(f"t {s['t']:.0f} s: rss {s['rss_mb']:.1f} MB, p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, "
-                     f"drops {drops}")
+            progress(
+                f"t {s['t']:.0f} s: rss {s['rss_mb']:.1f} MB, p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, "
+                f"drops {drops}"
+            )
     late += loop.late_steps
     m = loop.metrics()
     loop.close()
@@ -578,17 +689,32 @@ def soak(seconds: float = 1800.0, source: str = "camera", policy: Any = "efold-a
     tenth = max(1, len(samples) // 10)
     full = next((j for j, s in enumerate(samples) if max_records and s["t"] / DT >= max_records + 500), None)
     out = {
-        "source": source, "policy": policy, "realtime": bool(realtime), "seconds_requested": float(seconds),
-        "steps": int(done), "seconds": done * DT, "loop_ms_p50": _pct(allc, 50), "loop_ms_p99": _pct(allc, 99),
+        "source": source,
+        "policy": policy,
+        "realtime": bool(realtime),
+        "seconds_requested": float(seconds),
+        "steps": int(done),
+        "seconds": done * DT,
+        "loop_ms_p50": _pct(allc, 50),
+        "loop_ms_p99": _pct(allc, 99),
         "loop_ms_max": float(allc.max()) if allc.size else math.nan,
-        "overruns": int(np.count_nonzero(allc > 40.0)), "late_steps": int(late), "drops": int(drops),
-        "dropped": bool(drops or m.get("dropped")), "stopped_reason": m.get("stopped_reason"),
-        "hold_events": m.get("hold_events"), "mse_last_window": m.get("mse"),
-        "samples": samples, "sample_s": per * DT, "max_records": max_records,
-        "rss_mb_start": float(rss[0]), "rss_mb_end": float(rss[-1]), "rss_mb_max": float(rss.max()),
+        "overruns": int(np.count_nonzero(allc > 40.0)),
+        "late_steps": int(late),
+        "drops": int(drops),
+        "dropped": bool(drops or m.get("dropped")),
+        "stopped_reason": m.get("stopped_reason"),
+        "hold_events": m.get("hold_events"),
+        "mse_last_window": m.get("mse"),
+        "samples": samples,
+        "sample_s": per * DT,
+        "max_records": max_records,
+        "rss_mb_start": float(rss[0]),
+        "rss_mb_end": float(rss[-1]),
+        "rss_mb_max": float(rss.max()),
         "rss_growth_mb": float(rss[-1] - rss[0]),
         "rss_growth_after_window_mb": float(rss[-1] - rss[full]) if full is not None else None,
-        "p50_first": float(np.median(p50[:tenth])), "p50_last": float(np.median(p50[-tenth:])),
+        "p50_first": float(np.median(p50[:tenth])),
+        "p50_last": float(np.median(p50[-tenth:])),
         "p50_drift": float(np.median(p50[-tenth:]) / np.median(p50[:tenth])),
         "wall_s": time.perf_counter() - t_start,
     }

@@ -164,9 +164,12 @@ def _cmd_average(args: argparse.Namespace) -> int:
         sources.append({"policy": str(name), "epoch": meta.get("epoch"), "sha256": sidecar.get("sha256")})
     last = dict((getattr(loaded[-1], "metadata", {}) or {}).get("metadata") or {})
     last.pop("validation", None)  # measured for the last source, not for the average
-    meta = {**last, "name": args.out.name, "averaged_from": sources,
-            "averaging": "uniform weight average (SWA); first layer in raw-input coordinates, the last source's "
-                         "normaliser"}
+    meta = {
+        **last,
+        "name": args.out.name,
+        "averaged_from": sources,
+        "averaging": "uniform weight average (SWA); first layer in raw-input coordinates, the last source's normaliser",
+    }
     save_policy(avg, args.out, meta)
     sha = file_sha256(args.out / SAFETENSORS_NAME)
     print(json.dumps({"out": str(args.out), "averaged": len(loaded), "sha256": sha}, indent=2))

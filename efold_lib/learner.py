@@ -55,8 +55,9 @@ def cpu_bf16_units(cpuinfo: str | Path = "/proc/cpuinfo") -> bool:
         return False
 
 
-def resolve_precision(requested: str, supported: Callable[[], bool] | None = None,
-                      log: Callable[[str], None] = print) -> str:
+def resolve_precision(
+    requested: str, supported: Callable[[], bool] | None = None, log: Callable[[str], None] = print
+) -> str:
     """The precision a run will use: ``requested``, or ``fp32`` (with one line through ``log``) when ``bf16`` is
     asked for on a CPU without bf16 matrix units. Raises ``ValueError`` for an unknown precision."""
     if requested not in PRECISIONS:
@@ -169,8 +170,10 @@ class CompiledEfoldDDPG(_import_parent()):  # type: ignore[misc]
         if gradient_steps > 0:
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-            self.last_losses = {"actor_loss": float(a_sum) / gradient_steps,
-                                "critic_loss": float(c_sum) / gradient_steps}
+            self.last_losses = {
+                "actor_loss": float(a_sum) / gradient_steps,
+                "critic_loss": float(c_sum) / gradient_steps,
+            }
             if not all(math.isfinite(v) for v in self.last_losses.values()):
                 raise FloatingPointError(f"non-finite training loss {self.last_losses}")
             self.logger.record("train/actor_loss", self.last_losses["actor_loss"])

@@ -65,7 +65,7 @@ def rgb(name: str) -> np.ndarray:
     if name not in PALETTE:
         raise ValueError(f"no colour {name!r} in the palette; use one of {', '.join(PALETTE)}")
     h = PALETTE[name].lstrip("#")
-    return np.array([int(h[i:i + 2], 16) for i in (0, 2, 4)], dtype=np.uint8)
+    return np.array([int(h[i : i + 2], 16) for i in (0, 2, 4)], dtype=np.uint8)
 
 
 def figure_bundle(fig: Figure, alt: str, dpi: int = 100) -> dict[str, str]:

@@ -16,8 +16,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-PARTS: tuple[str, ...] = ("env_step", "rollout_action", "her_store", "her_sample", "gradient_steps",
-                          "target_update", "rollout_other", "validation", "checkpoint")
+PARTS: tuple[str, ...] = (
+    "env_step",
+    "rollout_action",
+    "her_store",
+    "her_sample",
+    "gradient_steps",
+    "target_update",
+    "rollout_other",
+    "validation",
+    "checkpoint",
+)
 """The parts of an epoch, in the order of the profile table. ``rollout_other`` is SB3's loop, the exploration
 noise and the input normaliser: the epoch's training time minus the timed parts."""
 
@@ -140,11 +149,21 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
         venv.close()
     epoch_s = max(train_s, overlapped_s) + timer.wall["validation"] + timer.wall["checkpoint"]
     epoch_cpu = train_cpu + timer.cpu["validation"] + timer.cpu["checkpoint"]
-    parts = {p: {"s": timer.wall[p], "cpu_s": timer.cpu[p], "pct": 100.0 * timer.wall[p] / epoch_s,
-                 "calls": timer.calls[p]} for p in PARTS}
-    return {"parts": parts, "epoch_s": epoch_s, "epoch_cpu_s": epoch_cpu, "train_s": train_s,
-            "train_cpu_s": train_cpu, "env_steps": int(env_steps), "gradient_steps": int(grad_steps),
-            "learner": label, "overlapped_validation_s": overlapped_s if overlap_validation else None}
+    parts = {
+        p: {"s": timer.wall[p], "cpu_s": timer.cpu[p], "pct": 100.0 * timer.wall[p] / epoch_s, "calls": timer.calls[p]}
+        for p in PARTS
+    }
+    return {
+        "parts": parts,
+        "epoch_s": epoch_s,
+        "epoch_cpu_s": epoch_cpu,
+        "train_s": train_s,
+        "train_cpu_s": train_cpu,
+        "env_steps": int(env_steps),
+        "gradient_steps": int(grad_steps),
+        "learner": label,
+        "overlapped_validation_s": overlapped_s if overlap_validation else None,
+    }
 
 
 def profile_markdown(profiles: dict[str, dict[str, Any]]) -> str:
@@ -156,6 +175,7 @@ def profile_markdown(profiles: dict[str, dict[str, Any]]) -> str:
         cells = [f"{profiles[n]['parts'][p]['s']:.2f} ({profiles[n]['parts'][p]['pct']:.1f} %)" for n in names]
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
     lines.append("| **epoch** | " + " | ".join(f"**{profiles[n]['epoch_s']:.1f}**" for n in names) + " |")
-    lines.append("| core-seconds (process CPU) | " + " | ".join(f"{profiles[n]['epoch_cpu_s']:.1f}" for n in names)
-                 + " |")
+    lines.append(
+        "| core-seconds (process CPU) | " + " | ".join(f"{profiles[n]['epoch_cpu_s']:.1f}" for n in names) + " |"
+    )
     return "\n".join(lines)

@@ -55,9 +55,15 @@ def seed_from_data(run_dir: Path, name: str, checkpoints: Path = CHECKPOINTS_DIR
     return True
 
 
-def train_recipe(recipe: str | Recipe, seed: int, overrides: dict[str, Any] | None = None,
-                 runs_root: str | Path = RUNS_DIR, progress: bool = True, max_minutes: float | None = None,
-                 checkpoints: Path = CHECKPOINTS_DIR) -> Any:
+def train_recipe(
+    recipe: str | Recipe,
+    seed: int,
+    overrides: dict[str, Any] | None = None,
+    runs_root: str | Path = RUNS_DIR,
+    progress: bool = True,
+    max_minutes: float | None = None,
+    checkpoints: Path = CHECKPOINTS_DIR,
+) -> Any:
     """Train (or go on with) one seed of a recipe through all its stages; returns the last stage's
     :class:`efold_lib.train.RunResult` (``None`` if the run had already finished).
 
@@ -89,8 +95,9 @@ def train_recipe(recipe: str | Recipe, seed: int, overrides: dict[str, Any] | No
     return result
 
 
-def snapshot_run(name: str, runs_root: str | Path = RUNS_DIR, checkpoints: Path = CHECKPOINTS_DIR,
-                 training: Path = TRAINING_DIR) -> Path:
+def snapshot_run(
+    name: str, runs_root: str | Path = RUNS_DIR, checkpoints: Path = CHECKPOINTS_DIR, training: Path = TRAINING_DIR
+) -> Path:
     """Copy run ``name``'s checkpoint, config, curve and top epochs to ``data/checkpoints/<name>/`` and its curve to
     ``data/training/<name>.csv``, ready to commit. Raises ``FileNotFoundError`` if the run has no checkpoint."""
     run_dir = Path(runs_root) / name

@@ -33,7 +33,6 @@ safetensors, and writes an atomic checkpoint (the previous one is kept) that
 inputs, HER and update ratio (their own target updates and entropy tuning).
 """
 
-
 from __future__ import annotations
 
 from efold_lib.training.build import (  # noqa: F401
@@ -78,7 +77,7 @@ from efold_lib.training.extensions import (  # noqa: F401
     HumanGoalCurriculum,
     ObsGoalExtractor,
     _tqc_class,
-    polyak_update,  # noqa: F401  (the profiler times it)
+    polyak_update,
 )
 from efold_lib.training.loop import (  # noqa: F401
     RunResult,

@@ -19,6 +19,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import itertools
 import json
 import sys
 import typing
@@ -47,9 +48,14 @@ def field_docs() -> dict[str, str]:
     tree = ast.parse(inspect.getsource(TrainConfig))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for node, nxt in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+    for node, nxt in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
             docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
 
@@ -94,23 +100,41 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recipe", default=None, help="a recipe file of efold_lib/recipes (train --list-recipes)")
     p.add_argument("--list-recipes", action="store_true", help="print the recipes and exit")
     p.add_argument("--seed", type=int_at_least(0), nargs="+", default=[0], help="one or more seeds, one run each")
-    p.add_argument("--reward", choices=CHOICES["reward"], nargs="+", default=None,
-                   help="one or more rewards (without a recipe; default dense; every reward x seed is one run)")
-    p.add_argument("--out", type=Path, default=None,
-                   help="runs folder (default runs/ with a recipe; required without one)")
-    p.add_argument("--goals", choices=["human", "upstream", "mixed"], default=None,
-                   help="shorthand: human-like goals (human_goals on), upstream's held goal (off), or a mix "
-                        "(--human-fraction, default 0.5)")
+    p.add_argument(
+        "--reward",
+        choices=CHOICES["reward"],
+        nargs="+",
+        default=None,
+        help="one or more rewards (without a recipe; default dense; every reward x seed is one run)",
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="runs folder (default runs/ with a recipe; required without one)"
+    )
+    p.add_argument(
+        "--goals",
+        choices=["human", "upstream", "mixed"],
+        default=None,
+        help="shorthand: human-like goals (human_goals on), upstream's held goal (off), or a mix "
+        "(--human-fraction, default 0.5)",
+    )
     p.add_argument("--no-keep-buffer", action="store_true", help="the same as --keep-buffer off")
     p.add_argument("--workers", type=int_at_least(1), default=1, help="runs trained side by side (default 1: in turn)")
-    p.add_argument("--engine", choices=["local", "ray"], default="local",
-                   help="local process pool (default) or Ray tasks (pip install ray; docs/scaling.md)")
+    p.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="local process pool (default) or Ray tasks (pip install ray; docs/scaling.md)",
+    )
     p.add_argument("--ray-address", default=None, help="join this Ray cluster ('auto', 'ray://HEAD:10001')")
-    p.add_argument("--max-minutes", type=positive_float, default=None,
-                   help="stop cleanly after the epoch that crosses this budget")
+    p.add_argument(
+        "--max-minutes", type=positive_float, default=None, help="stop cleanly after the epoch that crosses this budget"
+    )
     p.add_argument("--ship", metavar="NAME", default=None, help="copy the best policy to data/policies/NAME when done")
-    p.add_argument("--snapshot", action="store_true",
-                   help="with --recipe: copy each run's checkpoint, curve and top epochs into data/ and exit")
+    p.add_argument(
+        "--snapshot",
+        action="store_true",
+        help="with --recipe: copy each run's checkpoint, curve and top epochs into data/ and exit",
+    )
     p.add_argument("--no-progress", action="store_true")
     g = p.add_argument_group("settings (each overrides one TrainConfig field; default: the recipe's)")
     docs, hints = field_docs(), typing.get_type_hints(TrainConfig)
@@ -121,8 +145,14 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        g.add_argument(flag, *ALIASES.get(f.name, ()), dest=f.name, default=None, **_flag_type(f, hints),
-                       help=f"{docs.get(f.name, '')} (without a recipe: {shown})".replace("%", "%%"))
+        g.add_argument(
+            flag,
+            *ALIASES.get(f.name, ()),
+            dest=f.name,
+            default=None,
+            **_flag_type(f, hints),
+            help=f"{docs.get(f.name, '')} (without a recipe: {shown})".replace("%", "%%"),
+        )
     p.set_defaults(func=cmd_train)
 
 
@@ -130,8 +160,11 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
     """The config fields given on the command line (the ``--goals`` shorthand included)."""
     from efold_lib.train import TrainConfig
 
-    out = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-           if f.name not in SPECIAL and getattr(args, f.name, None) is not None}
+    out = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in SPECIAL and getattr(args, f.name, None) is not None
+    }
     if args.no_keep_buffer:
         out["keep_buffer"] = False
     if args.goals is not None:
@@ -187,13 +220,28 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg = configs[0]
         run_dir = args.out / run_name(cfg)
         r = train(cfg, run_dir, progress=True, max_minutes=args.max_minutes)
-        results = [{"reward": cfg.reward, "seed": cfg.seed, "run_dir": str(run_dir), "epochs": r.epochs,
-                    "env_steps": r.env_steps, "last": r.last, "best": r.best}]
+        results = [
+            {
+                "reward": cfg.reward,
+                "seed": cfg.seed,
+                "run_dir": str(run_dir),
+                "epochs": r.epochs,
+                "env_steps": r.env_steps,
+                "last": r.last,
+                "best": r.best,
+            }
+        ]
     else:
         try:
-            results = sweep(configs, args.out, workers=args.workers, engine=args.engine, max_minutes=args.max_minutes,
-                            ray_address=args.ray_address,
-                            progress=lambda r: print(f"done: {r['run_dir']} epoch {r['epochs']}", file=sys.stderr))
+            results = sweep(
+                configs,
+                args.out,
+                workers=args.workers,
+                engine=args.engine,
+                max_minutes=args.max_minutes,
+                ray_address=args.ray_address,
+                progress=lambda r: print(f"done: {r['run_dir']} epoch {r['epochs']}", file=sys.stderr),
+            )
         except RuntimeError as exc:
             if "needs Ray" in str(exc):
                 raise CliError(str(exc)) from None
@@ -222,11 +270,19 @@ def _run_recipe(args: argparse.Namespace, rec: Any, overrides: dict[str, Any], c
         raise CliError("--recipe runs its seeds in turn; start one command per seed to use several cores")
     results = []
     for c in configs:
-        r = train_recipe(rec, c.seed, overrides, runs_root=runs_root, progress=not args.no_progress,
-                         max_minutes=args.max_minutes)
+        r = train_recipe(
+            rec, c.seed, overrides, runs_root=runs_root, progress=not args.no_progress, max_minutes=args.max_minutes
+        )
         run_dir = Path(runs_root) / run_name(c)
-        results.append({"recipe": rec.name, "seed": c.seed, "run_dir": str(run_dir),
-                        "epochs": None if r is None else r.epochs, "last": None if r is None else r.last})
+        results.append(
+            {
+                "recipe": rec.name,
+                "seed": c.seed,
+                "run_dir": str(run_dir),
+                "epochs": None if r is None else r.epochs,
+                "last": None if r is None else r.last,
+            }
+        )
         if args.ship:
             ship(run_dir, args.ship if len(configs) == 1 else f"{args.ship}-seed{c.seed}")
     print(json.dumps(results, indent=2))

@@ -29,14 +29,20 @@ VALIDATION_KEYS: tuple[str, ...] = ("success_01", "success_005", "drops", "stand
 """The columns one validation adds to a row of the training curve."""
 
 
-def validation_numbers(policy: Any, val_trials: int, val_standard_episodes: int, val_seed: int,
-                       val_env: Any = None, std_env: Any = None) -> dict[str, Any]:
+def validation_numbers(
+    policy: Any, val_trials: int, val_standard_episodes: int, val_seed: int, val_env: Any = None, std_env: Any = None
+) -> dict[str, Any]:
     """The validation columns (:data:`VALIDATION_KEYS`) of ``policy``: the paper's sequential validation of
     ``val_trials`` trials and ``val_standard_episodes`` standard episodes, both from seed ``val_seed``."""
     val = sequential_validation(policy, n_trials=val_trials, seed=val_seed, env=val_env)
     std = standard_episodes(policy, n_episodes=val_standard_episodes, seed=val_seed, env=std_env)
-    return {"success_01": val.success_01, "success_005": val.success_005, "drops": val.drops,
-            "standard_success": std.success, "standard_drops": std.drops}
+    return {
+        "success_01": val.success_01,
+        "success_005": val.success_005,
+        "drops": val.drops,
+        "standard_success": std.success,
+        "standard_drops": std.drops,
+    }
 
 
 _ENVS: dict[str, Any] = {}  # the worker process's own validation environments, made once per process
@@ -48,8 +54,9 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def validate_policy_dir(policy_dir: str, val_trials: int, val_standard_episodes: int, val_seed: int,
-                        reward: str) -> dict[str, Any]:
+def validate_policy_dir(
+    policy_dir: str, val_trials: int, val_standard_episodes: int, val_seed: int, reward: str
+) -> dict[str, Any]:
     """:func:`validation_numbers` of the policy files in ``policy_dir`` (runs in the worker process)."""
     from efold_lib.env import make_env
     from efold_lib.policies import load_policy_dir
@@ -79,8 +86,9 @@ class AsyncValidator:
     ``reward``, ``val_trials``, ``val_standard_episodes`` and ``val_seed`` are the run's validation settings.
     """
 
-    def __init__(self, reward: str, val_trials: int, val_standard_episodes: int, val_seed: int,
-                 max_tries: int = 3) -> None:
+    def __init__(
+        self, reward: str, val_trials: int, val_standard_episodes: int, val_seed: int, max_tries: int = 3
+    ) -> None:
         self.args = (int(val_trials), int(val_standard_episodes), int(val_seed), str(reward))
         self.max_tries = int(max_tries)
         self._pool: ProcessPoolExecutor | None = None
@@ -146,7 +154,7 @@ class AsyncValidator:
             except BrokenProcessPool as exc:
                 self._restart(type(exc).__name__)
                 return self._collect(wait)
-            except Exception as exc:  # the validation itself raised: record it, do not retry the same error
+            except Exception as exc:  # noqa: BLE001 - the validation itself raised: record it, do not retry the same error
                 job.result = {}
                 job.notes.append(f"validation raised {type(exc).__name__}: {str(exc)[:120]}")
 

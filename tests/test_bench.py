@@ -98,8 +98,15 @@ def test_epoch_profile_accounts_for_the_whole_epoch():
     from efold_lib.profiling import PARTS, profile_epoch, profile_markdown
     from efold_lib.train import TrainConfig
 
-    cfg = TrainConfig(reward="sparse", cycles_per_epoch=2, val_trials=2, val_standard_episodes=2, compile=False,
-                      learning_starts=200, buffer_size=5_000)
+    cfg = TrainConfig(
+        reward="sparse",
+        cycles_per_epoch=2,
+        val_trials=2,
+        val_standard_episodes=2,
+        compile=False,
+        learning_starts=200,
+        buffer_size=5_000,
+    )
     prof = profile_epoch(cfg)
     parts = prof["parts"]
     assert prof["env_steps"] == 2 * 2 * 100 and prof["gradient_steps"] == 2 * 40

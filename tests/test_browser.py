@@ -93,23 +93,41 @@ class Lab:
         for name in ("05_human_online_teleop.ipynb", "06_pong.ipynb"):
             shutil.copy(ROOT / "notebooks" / name, self.work / name)
         settings = base / "settings"
-        for ext, values in (("notebook-extension/tracker", {"windowingMode": "none"}),  # every cell in the DOM
-                            ("apputils-extension/notification", {"fetchNews": "false", "checkForUpdates": False})):
+        for ext, values in (
+            ("notebook-extension/tracker", {"windowingMode": "none"}),  # every cell in the DOM
+            ("apputils-extension/notification", {"fetchNews": "false", "checkForUpdates": False}),
+        ):
             f = settings / "@jupyterlab" / f"{ext}.jupyterlab-settings"
             f.parent.mkdir(parents=True, exist_ok=True)
             f.write_text(json.dumps(values))
         self.port, self.token = _free_port(), os.urandom(16).hex()
-        cmd = [sys.executable, "-m", "jupyter", "lab", "--no-browser", "--ip=127.0.0.1", f"--port={self.port}",
-               f"--IdentityProvider.token={self.token}", f"--ServerApp.root_dir={self.work}",
-               f"--LabApp.user_settings_dir={settings}", f"--LabApp.workspaces_dir={base / 'workspaces'}"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "jupyter",
+            "lab",
+            "--no-browser",
+            "--ip=127.0.0.1",
+            f"--port={self.port}",
+            f"--IdentityProvider.token={self.token}",
+            f"--ServerApp.root_dir={self.work}",
+            f"--LabApp.user_settings_dir={settings}",
+            f"--LabApp.workspaces_dir={base / 'workspaces'}",
+        ]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--allow-root")
-        env = {**os.environ, "EFOLD_SMOKE": "1", "EFOLD_KEEP_APPS": "1",
-               "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-               "JUPYTER_RUNTIME_DIR": str(base / "runtime"), "JUPYTER_CONFIG_DIR": str(base / "config")}
+        env = {
+            **os.environ,
+            "EFOLD_SMOKE": "1",
+            "EFOLD_KEEP_APPS": "1",
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "JUPYTER_RUNTIME_DIR": str(base / "runtime"),
+            "JUPYTER_CONFIG_DIR": str(base / "config"),
+        }
         self.log = open(SHOTS / "jupyterlab.log", "w")
-        self.proc = subprocess.Popen(cmd, cwd=self.work, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd, cwd=self.work, env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
+        )
 
     def url(self, path: str) -> str:
         return f"http://127.0.0.1:{self.port}/{path.lstrip('/')}"
@@ -182,16 +200,18 @@ def _run_all(page, lab: Lab, name: str, timeout: float = 150.0) -> None:
     page.goto(lab.url(f"lab/tree/{name}?token={lab.token}&reset"))  # reset: a fresh layout, this notebook only
     nb = page.locator(".jp-NotebookPanel:visible")
     nb.locator(".jp-Cell").first.wait_for(timeout=60_000)
-    _until(lambda: page.locator(".jp-StatusBar-Widget", has_text=re.compile(r"\|\s*Idle")).count() > 0,
-           60, "the kernel did not become idle")
+    _until(
+        lambda: page.locator(".jp-StatusBar-Widget", has_text=re.compile(r"\|\s*Idle")).count() > 0,
+        60,
+        "the kernel did not become idle",
+    )
     page.locator(".lm-MenuBar-itemLabel", has_text=re.compile(r"^Run$")).click()
     page.locator(".lm-Menu-itemLabel", has_text=re.compile(r"^Run All Cells$")).click()
     n_code = nb.locator(".jp-CodeCell").count()
     t0 = time.monotonic()
 
     def finished():
-        err = nb.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.stderr']",
-                         has_text="Traceback")
+        err = nb.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.stderr']", has_text="Traceback")
         if err.count():
             raise AssertionError("a cell raised: " + err.first.inner_text()[-600:])
         prompts = nb.locator(".jp-CodeCell .jp-InputArea-prompt").all_inner_texts()
@@ -213,7 +233,8 @@ def _block(text: str) -> float:
 
 
 def _count_src_changes(page, selector: str, seconds: float) -> int:
-    return page.evaluate("""async ([sel, ms]) => {
+    return page.evaluate(
+        """async ([sel, ms]) => {
         const el = document.querySelector(sel);
         let n = 0;
         const obs = new MutationObserver((list) => { n += list.length; });
@@ -221,7 +242,9 @@ def _count_src_changes(page, selector: str, seconds: float) -> int:
         await new Promise((r) => setTimeout(r, ms));
         obs.disconnect();
         return n;
-    }""", [selector, int(seconds * 1000)])
+    }""",
+        [selector, int(seconds * 1000)],
+    )
 
 
 def _shot_array(locator) -> np.ndarray:
@@ -252,14 +275,18 @@ def lab_and_browser():
     try:
         lab.wait_ready()
         with sync_playwright() as pw:
-            args = ["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-                    f"--use-file-for-fake-video-capture={video}"]
+            args = [
+                "--use-fake-ui-for-media-stream",
+                "--use-fake-device-for-media-stream",
+                f"--use-file-for-fake-video-capture={video}",
+            ]
             if hasattr(os, "geteuid") and os.geteuid() == 0:
                 args.append("--no-sandbox")  # Chromium refuses to run as root with its sandbox
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
             # a second browser with a camera but no permission to use it: getUserMedia is refused
-            refusing = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                          args=[a for a in args if "fake-ui" not in a])
+            refusing = pw.chromium.launch(
+                executable_path=CHROMIUM, headless=True, args=[a for a in args if "fake-ui" not in a]
+            )
             try:
                 yield lab, browser, refusing
             finally:
@@ -301,8 +328,10 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
         assert diff > 0.5, f"the hand image did not change (mean pixel difference {diff:.2f})"
     with step("measure the view's update rate"):
         n = _count_src_changes(page, "img.efold-view", 3.0)
-        print(f"\nview update rate in the browser: {n / 3.0:.1f} frames/s ({n} image updates in 3 s, while "
-              f"running; status: {_status(page)[-40:]})")
+        print(
+            f"\nview update rate in the browser: {n / 3.0:.1f} frames/s ({n} image updates in 3 s, while "
+            f"running; status: {_status(page)[-40:]})"
+        )
     with step("Reset stops the loop"):
         page.locator(".widget-button", has_text=re.compile(r"^\s*Reset\s*$")).first.click()
         _until(lambda: _status(page).startswith("idle"), 3, "the status does not read idle after Reset")
@@ -322,9 +351,11 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
         fps_text = cam_label.inner_text()
         m = re.search(r"([\d.]+) fps sent", fps_text)
         holds = re.search(r"holds (\d+)", text)
-        print(f"browser camera frame rate, measured in the browser: {m.group(1) if m else '?'} frames/s "
-              f"({fps_text!r}); block {block:+.3f} rad vs marker {MARKER_HOLD:+.3f} rad 3 s after streaming began; "
-              f"HOLD events so far: {holds.group(1) if holds else '?'}")
+        print(
+            f"browser camera frame rate, measured in the browser: {m.group(1) if m else '?'} frames/s "
+            f"({fps_text!r}); block {block:+.3f} rad vs marker {MARKER_HOLD:+.3f} rad 3 s after streaming began; "
+            f"HOLD events so far: {holds.group(1) if holds else '?'}"
+        )
         assert "HOLD" not in text, f"HOLD with the browser camera streaming: {text}"
         assert abs(block - MARKER_HOLD) < 0.2, f"block {block:+.3f} rad, marker {MARKER_HOLD:+.3f} rad: {text}"
     with step("stop"):
@@ -359,8 +390,11 @@ def test_notebook_06_pong_in_a_real_browser(lab_and_browser):
         print(f"\nPong: ball moved {moved:.0f} px in 0.6 s; score line {' '.join(score.inner_text().split())!r}")
     with step("the browser refuses the camera: a clear status line and HOLD, no traceback"):
         page.locator(".efold-source select").first.select_option(label="browser webcam + printed marker")
-        _until(lambda: "permission refused" in _status(page) and "HOLD" in _status(page), 5,
-               "the status line does not say that the camera was refused, with HOLD")
+        _until(
+            lambda: "permission refused" in _status(page) and "HOLD" in _status(page),
+            5,
+            "the status line does not say that the camera was refused, with HOLD",
+        )
         tracebacks = page.locator(".jp-OutputArea-output", has_text="Traceback").count()
         assert tracebacks == 0, f"{tracebacks} output(s) with a traceback"
         print(f"camera refused: {_status(page)[:160]}")

@@ -16,8 +16,9 @@ from efold_lib import learner
 from efold_lib.train import EfoldDDPG, TrainConfig, build_model, export_policy, learner_label, make_vec_env, train
 from efold_lib.validator import AsyncValidator, validation_numbers
 
-SMALL = dict(buffer_size=5_000, learning_starts=150, cycles_per_epoch=2, val_trials=2, val_standard_episodes=2,
-             episode_steps=50)
+SMALL = dict(
+    buffer_size=5_000, learning_starts=150, cycles_per_epoch=2, val_trials=2, val_standard_episodes=2, episode_steps=50
+)
 
 
 def _filled_model(**kw):
@@ -29,8 +30,9 @@ def _filled_model(**kw):
 
 
 def _params(model):
-    return th.cat([p.detach().reshape(-1).clone() for p in list(model.actor.parameters()) +
-                   list(model.critic.parameters())])
+    return th.cat(
+        [p.detach().reshape(-1).clone() for p in list(model.actor.parameters()) + list(model.critic.parameters())]
+    )
 
 
 def _one_step_update(model, batch):
@@ -46,12 +48,26 @@ def test_compiled_and_bf16_steps_change_the_weights_like_the_eager_fp32_step():
     batch = eager.replay_buffer.sample(256, env=eager._vec_normalize_env)
     state = copy.deepcopy(eager.policy.state_dict())
     results = {}
-    for name, kw in {"eager": None, "compiled-fp32": dict(precision="fp32", compile=True),
-                     "eager-bf16": dict(precision="bf16", compile=False)}.items():
+    for name, kw in {
+        "eager": None,
+        "compiled-fp32": dict(precision="fp32", compile=True),
+        "eager-bf16": dict(precision="bf16", compile=False),
+    }.items():
         cls = EfoldDDPG if kw is None else learner.CompiledEfoldDDPG
-        model = cls("MultiInputPolicy", venv, learning_rate=cfg.learning_rate, batch_size=256, gamma=cfg.gamma,
-                    tau=1 - cfg.polyak, q_clip=eager.q_clip, action_l2=cfg.action_l2, device="cpu",
-                    policy_kwargs=eager.policy_kwargs, seed=0, **(kw or {}))
+        model = cls(
+            "MultiInputPolicy",
+            venv,
+            learning_rate=cfg.learning_rate,
+            batch_size=256,
+            gamma=cfg.gamma,
+            tau=1 - cfg.polyak,
+            q_clip=eager.q_clip,
+            action_l2=cfg.action_l2,
+            device="cpu",
+            policy_kwargs=eager.policy_kwargs,
+            seed=0,
+            **(kw or {}),
+        )
         model.policy.load_state_dict(state)  # the same weights and targets, a fresh Adam for each
         model.set_logger(Logger(None, []))
         results[name] = _one_step_update(model, batch)
@@ -98,6 +114,7 @@ def test_a_failed_compile_falls_back_to_eager_and_goes_on(monkeypatch, capsys):
     def broken_compile(fn, **kw):
         def call(*a, **k):
             raise RuntimeError("inductor: no C++ compiler\nlong trace")
+
         return call
 
     monkeypatch.setattr(learner.th, "compile", broken_compile)
@@ -162,8 +179,10 @@ def test_a_killed_validator_is_retried_and_noted(tmp_path):
         v.close()
     assert [r["epoch"] for r, _ in rows] == [1, 2]  # in order, one row each
     first = rows[0][0]
-    assert "validator crashed" in first["validator_note"] and first["success_01"] == validation_numbers(
-        policy, 2, 2, 10_000)["success_01"]
+    assert (
+        "validator crashed" in first["validator_note"]
+        and first["success_01"] == validation_numbers(policy, 2, 2, 10_000)["success_01"]
+    )
     assert v.restarts >= 1
 
 

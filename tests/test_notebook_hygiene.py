@@ -55,8 +55,9 @@ def test_every_figure_is_shown_with_alt_text(path):
         if c["cell_type"] != "code" or not any(f in _code(c) for f in FIGURE_CALLS):
             continue
         made = sum(_code(c).count(f) for f in FIGURE_CALLS)
-        calls = [n for n in ast.walk(_tree(c))
-                 if isinstance(n, ast.Call) and ast.unparse(n.func) == "plots.show_figure"]
+        calls = [
+            n for n in ast.walk(_tree(c)) if isinstance(n, ast.Call) and ast.unparse(n.func) == "plots.show_figure"
+        ]
         assert len(calls) == made, f"cell {k}: {made} figure(s), {len(calls)} shown with alt text"
         for call in calls:
             alt = call.args[1] if len(call.args) > 1 else None
@@ -80,8 +81,9 @@ def test_lines_of_block_goal_and_operator_use_the_palette(path):
             if want is None:
                 continue
             checked += 1
-            assert "color" in kw and ast.unparse(kw["color"]) == f"plots.PALETTE['{want}']", \
+            assert "color" in kw and ast.unparse(kw["color"]) == f"plots.PALETTE['{want}']", (
                 f"cell {k}: the {want} line {text!r} is not drawn in plots.PALETTE[{want!r}]"
+            )
     if path.name.startswith(("04_", "05_")):
         assert checked >= 4
 

@@ -43,8 +43,13 @@ def _fake_rollout(n: int = 30, dropped: bool = False) -> Rollout:
     goal = 0.05 * t  # continuous, goes past pi/2 but every step < pi
     angle = goal - 0.2 + 0.01 * np.sin(t)
     return Rollout(
-        goal=goal, angle=angle, rotation_error=np.abs(angle - goal), actions=np.zeros((n, 20)),
-        rewards=-np.abs(angle - goal), dropped=dropped, diverged=False,
+        goal=goal,
+        angle=angle,
+        rotation_error=np.abs(angle - goal),
+        actions=np.zeros((n, 20)),
+        rewards=-np.abs(angle - goal),
+        dropped=dropped,
+        diverged=False,
     )
 
 
@@ -107,8 +112,13 @@ def test_plot_tracking_data_equal_inputs():
 def test_plot_tracking_unwraps_and_marks_drop():
     ro = _fake_rollout(dropped=True)
     wrapped = Rollout(
-        goal=np.angle(np.exp(1j * (ro.goal + 3.0))), angle=np.angle(np.exp(1j * (ro.angle + 3.0))),
-        rotation_error=ro.rotation_error, actions=ro.actions, rewards=ro.rewards, dropped=True, diverged=False,
+        goal=np.angle(np.exp(1j * (ro.goal + 3.0))),
+        angle=np.angle(np.exp(1j * (ro.angle + 3.0))),
+        rotation_error=ro.rotation_error,
+        actions=ro.actions,
+        rewards=ro.rewards,
+        dropped=True,
+        diverged=False,
     )
     _, ax = plt.subplots()
     assert plots.plot_tracking(wrapped, ax=ax) is ax

@@ -248,8 +248,9 @@ def test_play_games_totals_and_table_markdown(tmp_path):
     with pytest.raises(ValueError):
         play_game("joystick")
     out = tmp_path / "pong.json"
-    table = pong_table(games=1, sensors=("imu",), policies=("efold-authors", "no-such-policy"), out=out,
-                       config=PongConfig(balls=1))
+    table = pong_table(
+        games=1, sensors=("imu",), policies=("efold-authors", "no-such-policy"), out=out, config=PongConfig(balls=1)
+    )
     data = json.loads(out.read_text())
     assert [r["control"] for r in data["rows"]] == ["direct", "telemanipulated"]
     assert data["missing_policies"] and data["paper"]["direct"] == {"hits": 25, "failures": 0}
@@ -277,8 +278,13 @@ def test_cli_pong_writes_json(tmp_path):
 def test_cli_pong_bad_input_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a policy")
-    for args in (["--policy", str(bad)], ["--policy", "no-such-policy"], ["--ball-speed", "nan"],
-                 ["--deadband", "5"], ["--games", "0"]):
+    for args in (
+        ["--policy", str(bad)],
+        ["--policy", "no-such-policy"],
+        ["--ball-speed", "nan"],
+        ["--deadband", "5"],
+        ["--games", "0"],
+    ):
         r = _cli("pong", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr

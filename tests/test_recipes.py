@@ -29,10 +29,22 @@ def test_every_recipe_states_every_setting_with_a_comment():
 def test_the_paper_recipes_are_the_papers_method_at_200_epochs():
     for name, reward in (("paper-sparse", "sparse"), ("paper-dense", "dense")):
         c = recipes.config(recipes.load_recipe(name), seed=3)
-        assert (c.reward, c.epochs, c.algo, c.human_goals, c.human_fraction, c.her_k) == (reward, 200, "ddpg", True,
-                                                                                          1.0, 4)
+        assert (c.reward, c.epochs, c.algo, c.human_goals, c.human_fraction, c.her_k) == (
+            reward,
+            200,
+            "ddpg",
+            True,
+            1.0,
+            4,
+        )
         assert (c.learning_rate, c.batch_size, c.gamma, c.polyak, c.action_l2, c.drop_fails) == (
-            1e-3, 256, 0.98, 0.95, 1.0, False)
+            1e-3,
+            256,
+            0.98,
+            0.95,
+            1.0,
+            False,
+        )
         assert (c.val_trials, c.seed, c.recipe) == (50, 3, name)
 
 
@@ -41,7 +53,9 @@ def test_efold_best_schedules_its_settings_by_epoch_like_the_shipped_lineage():
     at = {e: recipes.config(r, 1, e) for e in (1, 62, 63, 160, 161, 192, 193, 234, 235, 273, 274, 336)}
     assert [at[e].drop_fails for e in (62, 63)] == [False, True]
     assert [(at[e].human_goals, at[e].human_fraction, at[e].sparse_threshold) for e in (160, 161)] == [
-        (False, 1.0, 0.1), (True, 0.5, 0.05)]
+        (False, 1.0, 0.1),
+        (True, 0.5, 0.05),
+    ]
     assert [at[e].learning_rate for e in (1, 192, 193, 234, 235, 336)] == [1e-3, 1e-3, 3e-4, 3e-4, 1e-4, 1e-4]
     assert [at[e].action_l2 for e in (273, 274)] == [1.0, 1.5]
     assert r.boundaries() == [62, 160, 192, 234, 273, 336]
@@ -103,9 +117,14 @@ def test_cli_recipe_errors_exit_2_with_one_line(capsys, tmp_path):
     assert main(["train", "--list-recipes"]) == 0
     out = capsys.readouterr().out
     assert "paper-sparse: 200 epochs" in out and "efold-best: 336 epochs" in out
-    for argv in (["--recipe", "nope"], ["--recipe", "paper-sparse", "--action-l2", "-1"],
-                 ["--recipe", "paper-sparse", "--reward", "dense"], ["--recipe", "paper-sparse", "--precision", "fp8"],
-                 ["--recipe", "paper-sparse", "--compile", "maybe"], ["--snapshot", "--out", str(tmp_path)]):
+    for argv in (
+        ["--recipe", "nope"],
+        ["--recipe", "paper-sparse", "--action-l2", "-1"],
+        ["--recipe", "paper-sparse", "--reward", "dense"],
+        ["--recipe", "paper-sparse", "--precision", "fp8"],
+        ["--recipe", "paper-sparse", "--compile", "maybe"],
+        ["--snapshot", "--out", str(tmp_path)],
+    ):
         assert main(["train", *argv]) == 2, argv
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1, (argv, err)
@@ -113,11 +132,27 @@ def test_cli_recipe_errors_exit_2_with_one_line(capsys, tmp_path):
 
 def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys):
     base = recipes.load_recipe("efold-best")
-    r = recipes.Recipe(base.name, base.description, base.settings,
-                       (recipes.Stage(2, {"drop_fails": True}), recipes.Stage(3, {"learning_rate": 1e-4})))
-    ov = dict(epochs=3, cycles_per_epoch=1, episodes_per_cycle=2, episode_steps=50, learning_starts=100,
-              buffer_size=3000, val_trials=2, val_standard_episodes=2, eval_every=1, keep_top=1, batch_size=32,
-              hidden=(32, 32), compile=False)
+    r = recipes.Recipe(
+        base.name,
+        base.description,
+        base.settings,
+        (recipes.Stage(2, {"drop_fails": True}), recipes.Stage(3, {"learning_rate": 1e-4})),
+    )
+    ov = dict(
+        epochs=3,
+        cycles_per_epoch=1,
+        episodes_per_cycle=2,
+        episode_steps=50,
+        learning_starts=100,
+        buffer_size=3000,
+        val_trials=2,
+        val_standard_episodes=2,
+        eval_every=1,
+        keep_top=1,
+        batch_size=32,
+        hidden=(32, 32),
+        compile=False,
+    )
     res = train_recipe(r, 4, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path / "ckpt")
     name = run_name(recipes.config(r, 4, 1, ov))
     assert res.epochs == 3 and name.startswith("efold-best-") and name.endswith("-seed4")
@@ -147,5 +182,6 @@ def test_a_sidecar_names_its_recipe_commit_checkpoint_and_command():
     assert meta["checkpoint"].startswith("data/checkpoints/paper-dense-precisionbf16-seed2/checkpoint.pt")
     assert len(meta["git_commit"].split("+")[0]) == 40 and meta["config"]["overrides"] == {"precision": "bf16"}
     old = TrainConfig(reward="sparse", seed=1, learning_rate=1e-4, drop_fails=False)
-    assert regenerate_command(old) == ("python -m efold_lib train --reward sparse --seed 1 --out runs "
-                                       "--drop-fails off --learning-rate 0.0001")
+    assert regenerate_command(old) == (
+        "python -m efold_lib train --reward sparse --seed 1 --out runs --drop-fails off --learning-rate 0.0001"
+    )

@@ -61,8 +61,13 @@ class FakeEnv:
         self.steps += 1
         self.angle += self.gain * (self.goal - self.angle)
         dropped = self.drop_at is not None and self.steps >= self.drop_at
-        return self._obs(), 0.0, dropped, False, {"angle": self.angle, "dropped": dropped, "diverged": False,
-                                                  "tilt": self.tilts.get(self.steps, 0.05)}
+        return (
+            self._obs(),
+            0.0,
+            dropped,
+            False,
+            {"angle": self.angle, "dropped": dropped, "diverged": False, "tilt": self.tilts.get(self.steps, 0.05)},
+        )
 
     def close(self):
         pass
@@ -126,8 +131,9 @@ def test_loop_timing_on_a_fake_clock():
     assert m["late_steps"] == 0
     # fast mode: no sleeping at all
     clock2 = FakeClock()
-    loop2 = TeleopLoop(ClockPolicy(clock2, base=0.002), SliderSource(SimpleNamespace(value=0.3)), env=FakeEnv(),
-                       clock=clock2)
+    loop2 = TeleopLoop(
+        ClockPolicy(clock2, base=0.002), SliderSource(SimpleNamespace(value=0.3)), env=FakeEnv(), clock=clock2
+    )
     m2 = loop2.run(2.0, realtime=False)
     assert m2["steps"] == 50 and clock2.slept == 0.0
     assert clock2.t == pytest.approx(50 * 0.002)
@@ -140,8 +146,13 @@ def test_runs_freeze_the_garbage_collector_unless_told_not_to():
     def frozen_after(freeze_gc: bool) -> int:
         gc.unfreeze()
         clock = FakeClock()
-        loop = TeleopLoop(ClockPolicy(clock, base=0.002), SliderSource(SimpleNamespace(value=0.3)), env=FakeEnv(),
-                          clock=clock, freeze_gc=freeze_gc)
+        loop = TeleopLoop(
+            ClockPolicy(clock, base=0.002),
+            SliderSource(SimpleNamespace(value=0.3)),
+            env=FakeEnv(),
+            clock=clock,
+            freeze_gc=freeze_gc,
+        )
         loop.run(0.2)
         return gc.get_freeze_count()
 
@@ -182,8 +193,10 @@ def test_asyncio_run_yields_and_paces():
 
 
 # ---------------------------------------------------------------------------- safety
-@pytest.mark.parametrize("bad", [float("nan"), None, "1.5", "left", 1e12, -1e4, float("inf"), True, [1.0], 1 + 2j,
-                                 np.array([1.0, 2.0]), object()])
+@pytest.mark.parametrize(
+    "bad",
+    [float("nan"), None, "1.5", "left", 1e12, -1e4, float("inf"), True, [1.0], 1 + 2j, np.array([1.0, 2.0]), object()],
+)
 def test_bad_commands_are_rejected_and_reported(bad):
     value, reason = validate_command(bad)
     assert value is None and reason
@@ -203,8 +216,9 @@ def test_good_commands_accepted():
 def test_rejected_commands_never_reach_the_env():
     slider = SimpleNamespace(value=0.2)
     fake = FakeEnv()
-    loop = TeleopLoop(SimpleNamespace(act=lambda obs: np.zeros(20)), SliderSource(slider), env=fake,
-                      safety=SafetyLayer(max_rate=None))
+    loop = TeleopLoop(
+        SimpleNamespace(act=lambda obs: np.zeros(20)), SliderSource(slider), env=fake, safety=SafetyLayer(max_rate=None)
+    )
     loop.run(0.2)
     for bad in (float("nan"), None, "abc", 1e12):
         slider.value = bad
@@ -304,9 +318,19 @@ def test_command_prediction_is_off_in_hold_and_restarts_after_it():
     assert s.update(2.0, 16 * DT, 0.3).lead == pytest.approx(0.0)
 
 
-@pytest.mark.parametrize("bad", [dict(lead_s=-0.1), dict(lead_s=math.nan), dict(lead_s="0.1"),
-                                 dict(lead_window=1), dict(lead_window=2.5), dict(lead_window=True),
-                                 dict(max_lead=-1.0), dict(max_lead=math.inf)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(lead_s=-0.1),
+        dict(lead_s=math.nan),
+        dict(lead_s="0.1"),
+        dict(lead_window=1),
+        dict(lead_window=2.5),
+        dict(lead_window=True),
+        dict(max_lead=-1.0),
+        dict(max_lead=math.inf),
+    ],
+)
 def test_command_prediction_settings_are_checked(bad):
     with pytest.raises(ValueError, match="lead"):
         SafetyLayer(**bad)
@@ -391,8 +415,9 @@ def test_estop_latches_until_reset():
 
 
 def test_drop_stops_the_loop_and_reports():
-    loop = TeleopLoop(SimpleNamespace(act=lambda obs: np.zeros(20)), SliderSource(SimpleNamespace(value=0.1)),
-                      env=FakeEnv(drop_at=7))
+    loop = TeleopLoop(
+        SimpleNamespace(act=lambda obs: np.zeros(20)), SliderSource(SimpleNamespace(value=0.1)), env=FakeEnv(drop_at=7)
+    )
     m = loop.run(2.0)
     assert m["steps"] == 7 and m["dropped"]
     assert "drop" in m["stopped_reason"] and "Reset" in m["stopped_reason"]
@@ -503,8 +528,7 @@ def test_loop_writes_a_replayable_log(tmp_path: Path):
     path = tmp_path / "loop.jsonl"
     slider = SimpleNamespace(value=0.4)
     log = RunLog(path, meta={"what": "loop"})
-    loop = TeleopLoop(SimpleNamespace(act=lambda obs: np.full(20, 0.995)), SliderSource(slider), env=FakeEnv(),
-                      log=log)
+    loop = TeleopLoop(SimpleNamespace(act=lambda obs: np.full(20, 0.995)), SliderSource(slider), env=FakeEnv(), log=log)
     loop.run(0.4)
     slider.value = "oops"
     loop.step()
@@ -587,8 +611,9 @@ def test_cli_exits_2_with_one_line_on_a_bad_csv(tmp_path: Path, capsys):
 
     bad = tmp_path / "bad.csv"
     bad.write_text("step,goal_rad\n0,0.1\n1,abc\n")
-    rc = main(["teleop", "--source", "csv", "--csv", str(bad), "--fast", "--seconds", "1",
-               "--json", str(tmp_path / "o.json")])
+    rc = main(
+        ["teleop", "--source", "csv", "--csv", str(bad), "--fast", "--seconds", "1", "--json", str(tmp_path / "o.json")]
+    )
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "line 3" in err
     assert not (tmp_path / "o.json").exists()
@@ -605,12 +630,37 @@ def test_cli_csv_replay_writes_the_measurements(tmp_path: Path, capsys):
     csv = tmp_path / "g.csv"
     goals.save_csv(csv, goals.Sinusoid(0.5, 0.15), n=60)
     out = tmp_path / "m.json"
-    rc = main(["teleop", "--source", "csv", "--csv", str(csv), "--policy", "zero", "--fast", "--seconds", "2",
-               "--json", str(out), "--log", str(tmp_path / "l.jsonl")])
+    rc = main(
+        [
+            "teleop",
+            "--source",
+            "csv",
+            "--csv",
+            str(csv),
+            "--policy",
+            "zero",
+            "--fast",
+            "--seconds",
+            "2",
+            "--json",
+            str(out),
+            "--log",
+            str(tmp_path / "l.jsonl"),
+        ]
+    )
     assert rc == 0
     m = json.loads(out.read_text())
-    for key in ("loop_ms_p50", "loop_ms_p99", "overruns", "mse", "saturation_pct", "dropped", "hold_events",
-                "latency_steps", "latency_s"):
+    for key in (
+        "loop_ms_p50",
+        "loop_ms_p99",
+        "overruns",
+        "mse",
+        "saturation_pct",
+        "dropped",
+        "hold_events",
+        "latency_steps",
+        "latency_s",
+    ):
         assert key in m
     assert m["steps"] == 50 and m["source"] == "csv"
     assert json.loads(capsys.readouterr().out)["steps"] == 50
@@ -626,8 +676,27 @@ def test_cli_lead_runs_the_goal_ahead_of_a_replayed_ramp(tmp_path: Path, capsys)
     logs = {}
     for lead in ("0", "0.2"):
         log = tmp_path / f"l{lead}.jsonl"
-        assert main(["teleop", "--source", "csv", "--csv", str(csv), "--policy", "zero", "--fast", "--seconds", "2",
-                     "--lead", lead, "--log", str(log)]) == 0
+        assert (
+            main(
+                [
+                    "teleop",
+                    "--source",
+                    "csv",
+                    "--csv",
+                    str(csv),
+                    "--policy",
+                    "zero",
+                    "--fast",
+                    "--seconds",
+                    "2",
+                    "--lead",
+                    lead,
+                    "--log",
+                    str(log),
+                ]
+            )
+            == 0
+        )
         logs[lead] = load_run_log(log)
     capsys.readouterr()
     ahead = np.asarray(logs["0.2"]["goal"]) - np.asarray(logs["0"]["goal"])
@@ -646,8 +715,31 @@ def test_cli_leash_holds_a_replayed_jump_near_the_block(tmp_path: Path, capsys):
     goals.save_csv(csv, np.r_[np.zeros(30), np.full(50, 2.5)], n=80)
     log = tmp_path / "j.jsonl"
     out = tmp_path / "j.json"
-    assert main(["teleop", "--source", "csv", "--csv", str(csv), "--policy", "zero", "--fast", "--seconds", "3",
-                 "--leash", "0.4", "--max-rate", "100", "--log", str(log), "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "teleop",
+                "--source",
+                "csv",
+                "--csv",
+                str(csv),
+                "--policy",
+                "zero",
+                "--fast",
+                "--seconds",
+                "3",
+                "--leash",
+                "0.4",
+                "--max-rate",
+                "100",
+                "--log",
+                str(log),
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     run = load_run_log(log)
     gap = np.abs(np.asarray(run["goal"]) - np.asarray(run["angle"]))
@@ -662,8 +754,9 @@ def test_table_iv_with_and_without_a_lead_renders_one_markdown_table(tmp_path: P
     paths = []
     for lead in (0.0, 0.16):
         out = tmp_path / f"t{lead}.json"
-        res = table_iv(tests=2, seconds=1.0, sensors=("imu",), policies=("zero", "no-such-policy"), out=out,
-                       lead_s=lead)
+        res = table_iv(
+            tests=2, seconds=1.0, sensors=("imu",), policies=("zero", "no-such-policy"), out=out, lead_s=lead
+        )
         assert res["config"]["lead_s"] == lead and list(res["cells"]) == ["imu/zero"]
         assert "no-such-policy" in res["missing_policies"]
         assert [t["seed"] for t in res["cells"]["imu/zero"]["tests"]] == [0, 1]
@@ -692,13 +785,32 @@ def test_table_iv_merge_re_measures_one_policy_and_keeps_the_other_rows(tmp_path
     assert on_disk["created"] == first["created"] and list(on_disk["remeasured"]) == ["random"]
     assert merged["cells"]["imu/random"]["tests"][0]["seed"] == 0
     assert "Rows of `random` re-measured" in table_iv_markdown([on_disk])
-    with pytest.raises(ValueError, match="cannot merge.*tests 1 .asked 2"):
+    with pytest.raises(ValueError, match=r"cannot merge.*tests 1 .asked 2"):
         table_iv(tests=2, seconds=0.4, sensors=("imu",), policies=("zero",), out=out, merge=True)
     with pytest.raises(FileNotFoundError, match="nothing to merge"):
         table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("zero",), out=tmp_path / "none.json", merge=True)
     assert json.loads(out.read_text()) == on_disk  # a refused merge leaves the file alone
-    assert main(["teleop-table", "--tests", "1", "--seconds", "0.4", "--sensors", "imu", "--policies", "zero",
-                 "--lead", "0.1", "--merge", "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "teleop-table",
+                "--tests",
+                "1",
+                "--seconds",
+                "0.4",
+                "--sensors",
+                "imu",
+                "--policies",
+                "zero",
+                "--lead",
+                "0.1",
+                "--merge",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     assert "cannot merge" in capsys.readouterr().err
 
 
@@ -706,12 +818,19 @@ def test_lead_effect_pairs_tests_by_seed_and_skips_unmatched_cells():
     from efold_lib.teleop.measure import lead_effect
 
     def res(lead, cells):
-        return {"config": {"lead_s": lead}, "cells": {k: {"tests": [{"seed": s, "mse_operator": m} for s, m in v]}
-                                                      for k, v in cells.items()}}
+        return {
+            "config": {"lead_s": lead},
+            "cells": {k: {"tests": [{"seed": s, "mse_operator": m} for s, m in v]} for k, v in cells.items()},
+        }
 
     base = res(0.0, {"imu/a": [(0, 0.10), (1, 0.20), (2, 0.30), (3, 0.40)], "camera/a": [(0, 0.1)]})
-    led = res(0.16, {"imu/a": [(3, 0.30), (1, 0.15), (2, 0.35), (0, 0.05), (9, 5.0)],  # seed 9: no partner
-                     "imu/b": [(0, 0.1), (1, 0.2)]})  # no lead-0 cell: skipped
+    led = res(
+        0.16,
+        {
+            "imu/a": [(3, 0.30), (1, 0.15), (2, 0.35), (0, 0.05), (9, 5.0)],  # seed 9: no partner
+            "imu/b": [(0, 0.1), (1, 0.2)],
+        },
+    )  # no lead-0 cell: skipped
     rows = lead_effect([base, led])
     assert len(rows) == 1
     r = rows[0]
@@ -786,8 +905,12 @@ def test_imu_stream_device_source_holds_when_the_stream_stops():
     imu = ImuStreamSource.udp(host="127.0.0.1", port=0)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        loop = TeleopLoop(SimpleNamespace(act=lambda obs: np.zeros(20)), DeviceSource(imu, name="imu-stream"),
-                          env=FakeEnv(), safety=SafetyLayer(max_rate=None, blend_s=0.0))
+        loop = TeleopLoop(
+            SimpleNamespace(act=lambda obs: np.zeros(20)),
+            DeviceSource(imu, name="imu-stream"),
+            env=FakeEnv(),
+            safety=SafetyLayer(max_rate=None, blend_s=0.0),
+        )
         for k in range(10):
             tx.sendto(f"t={k * DT:.2f} angle={0.05 * k:.3f}\n".encode(), imu.address)
             time.sleep(0.005)

@@ -45,8 +45,13 @@ class FollowEnv:
         self.steps += 1
         self.angle += 0.5 * (self.goal - self.angle)
         dropped = self.drop_at is not None and self.steps >= self.drop_at
-        return self._obs(), 0.0, dropped, False, {"angle": self.angle, "dropped": dropped, "diverged": False,
-                                                  "tilt": 0.0}
+        return (
+            self._obs(),
+            0.0,
+            dropped,
+            False,
+            {"angle": self.angle, "dropped": dropped, "diverged": False, "tilt": 0.0},
+        )
 
     def close(self):
         pass
@@ -64,8 +69,13 @@ def run(coro):
 EXPECTED = {
     "start": {"idle": "running", "stopped": "running", "running": "running"},
     "stop": {"running": "stopped", "idle": "idle", "stopped": "stopped", "estopped": "estopped", "ended": "ended"},
-    "estop": {"idle": "estopped", "running": "estopped", "stopped": "estopped", "estopped": "estopped",
-              "ended": "estopped"},
+    "estop": {
+        "idle": "estopped",
+        "running": "estopped",
+        "stopped": "estopped",
+        "estopped": "estopped",
+        "ended": "estopped",
+    },
     "reset": {"idle": "idle", "running": "idle", "stopped": "idle", "estopped": "idle", "ended": "idle"},
     "end": {"running": "ended"},
     "finish": {"running": "stopped"},
@@ -263,8 +273,9 @@ def test_chart_draws_operator_goal_and_block_on_one_unwrapped_scale():
     lo, hi = chart.y_range
     assert lo > -1.0 and hi > 5.0  # -1.20 itself is nowhere on the chart
     col = img[:, -1]
-    assert (col[chart.row_of(op[-1])] == plots.rgb("operator")).all() or \
-        (col[chart.row_of(op[-1])] == plots.rgb("goal")).all()  # the goal is drawn over the operator there
+    assert (col[chart.row_of(op[-1])] == plots.rgb("operator")).all() or (
+        col[chart.row_of(op[-1])] == plots.rgb("goal")
+    ).all()  # the goal is drawn over the operator there
     assert (img == plots.rgb("block")).all(axis=2).any() and (img == plots.rgb("goal")).all(axis=2).any()
 
 

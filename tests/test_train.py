@@ -28,8 +28,16 @@ from efold_lib.train import (
     train,
 )
 
-TINY = dict(buffer_size=5_000, learning_starts=150, batch_size=32, hidden=(32, 32), cycles_per_epoch=2,
-            val_trials=2, val_standard_episodes=2, episode_steps=50)
+TINY = dict(
+    buffer_size=5_000,
+    learning_starts=150,
+    batch_size=32,
+    hidden=(32, 32),
+    cycles_per_epoch=2,
+    val_trials=2,
+    val_standard_episodes=2,
+    episode_steps=50,
+)
 
 
 def _model(**kw):
@@ -60,8 +68,11 @@ def test_extractor_feeds_observation_and_desired_goal_only():
     cfg, venv, model = _model()
     ext = model.actor.features_extractor
     assert isinstance(ext, ObsGoalExtractor) and ext.features_dim == 68
-    obs = {"observation": th.arange(61.0)[None], "desired_goal": 100 + th.arange(7.0)[None],
-           "achieved_goal": th.full((1, 7), -1.0)}
+    obs = {
+        "observation": th.arange(61.0)[None],
+        "desired_goal": 100 + th.arange(7.0)[None],
+        "achieved_goal": th.full((1, 7), -1.0),
+    }
     out = ext(obs)
     assert out.shape == (1, 68)
     np.testing.assert_array_equal(out[0, :61].numpy(), np.arange(61.0))
@@ -305,15 +316,22 @@ def test_curve_names_tell_the_variants_apart():
     assert name(reward="dense") == "ddpg_dense_seed0_recipe_clip"
     assert name(reward="dense", target_clip="reward_range") == "ddpg_dense_seed0"
     assert name(reward="sparse", target_clip="reward_range") == name(reward="sparse")  # the same clip for sparse
-    old = {k: v for k, v in TrainConfig(reward="dense").to_json().items()
-           if k not in ("target_clip", "goal_stats", "drop_fails")}
+    old = {
+        k: v
+        for k, v in TrainConfig(reward="dense").to_json().items()
+        if k not in ("target_clip", "goal_stats", "drop_fails")
+    }
     assert curve_name(old) == "ddpg_dense_seed0"  # the shipped first dense run keeps its name
     assert name(reward="sparse", human_goals=False, learning_rate=3e-4) == "ddpg_sparse_seed0_upstream_goals_lr3e-04"
     assert name(reward="sparse", human_goals=False, batch_size=1024) == "ddpg_sparse_seed0_upstream_goals_bs1024"
-    assert (name(reward="sparse", human_goals=False, learning_rate=1e-4, action_l2=3.0)
-            == "ddpg_sparse_seed0_upstream_goals_lr1e-04_al23")
-    assert (name(reward="dense", dense_scale=1 / math.pi, dense_bonus=0.0)
-            == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0")
+    assert (
+        name(reward="sparse", human_goals=False, learning_rate=1e-4, action_l2=3.0)
+        == "ddpg_sparse_seed0_upstream_goals_lr1e-04_al23"
+    )
+    assert (
+        name(reward="dense", dense_scale=1 / math.pi, dense_bonus=0.0)
+        == "ddpg_dense_seed0_recipe_clip_dscale0.318_dbonus0"
+    )
     assert name(reward="sparse", dense_scale=0.5, goal_stats="desired") == "ddpg_sparse_seed0"  # dense-only settings
     assert name(reward="sparse", human_goals=False, goal_stats="her") == "ddpg_sparse_seed0_upstream_goals_her_gstats"
     assert name(reward="sparse", goal_stats="her", drop_fails=True) == "ddpg_sparse_seed0_her_gstats_dropfail"
@@ -427,7 +445,7 @@ def test_a_staged_run_keeps_its_replay_buffer(tmp_path, capsys):
     # the buffer a resumed model gets is the one the stage left, transition for transition
     cfg_, venv, model = _model(**{"epochs": 3, "reward": "sparse"})
     assert load_replay_buffer(tmp_path, model, first.env_steps) == first.env_steps
-    np.testing.assert_array_equal(model.replay_buffer.actions[:first.env_steps], saved_actions)
+    np.testing.assert_array_equal(model.replay_buffer.actions[: first.env_steps], saved_actions)
     assert model.replay_buffer.pos == first.env_steps
     # a buffer from another step is not used with this checkpoint
     assert load_replay_buffer(tmp_path, model, first.env_steps + 1) == 0
@@ -469,9 +487,32 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
 
     seen = []
     monkeypatch.setattr(tr, "sweep", lambda configs, *a, **k: seen.extend(configs) or [])
-    assert main(["train", "--reward", "sparse", "--seed", "0", "1", "--out", str(tmp_path), "--learning-rate",
-                 "3e-4", "--keep-top", "0", "--batch-size", "1024", "--no-progress"]) == 0
-    assert [(c.seed, c.learning_rate, c.keep_top, c.batch_size) for c in seen] == [(0, 3e-4, 0, 1024), (1, 3e-4, 0, 1024)]
+    assert (
+        main(
+            [
+                "train",
+                "--reward",
+                "sparse",
+                "--seed",
+                "0",
+                "1",
+                "--out",
+                str(tmp_path),
+                "--learning-rate",
+                "3e-4",
+                "--keep-top",
+                "0",
+                "--batch-size",
+                "1024",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert [(c.seed, c.learning_rate, c.keep_top, c.batch_size) for c in seen] == [
+        (0, 3e-4, 0, 1024),
+        (1, 3e-4, 0, 1024),
+    ]
     assert main(["train", "--out", str(tmp_path), "--learning-rate", "-1"]) == 2
     assert main(["train", "--out", str(tmp_path), "--batch-size", "0"]) == 2
     seen.clear()
@@ -480,12 +521,28 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     for bad in ("-1", "nan", "inf", "x"):
         assert main(["train", "--out", str(tmp_path), "--action-l2", bad]) == 2
     seen.clear()
-    assert main(["train", "--reward", "dense", "--out", str(tmp_path), "--dense-scale", "0.5", "--dense-bonus", "0",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--reward",
+                "dense",
+                "--out",
+                str(tmp_path),
+                "--dense-scale",
+                "0.5",
+                "--dense-bonus",
+                "0",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert [(c.dense_scale, c.dense_bonus, c.goal_stats) for c in seen] == [(0.5, 0.0, "her")]
     seen.clear()
-    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goal-stats", "desired",
-                 "--no-progress"]) == 0
+    assert (
+        main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goal-stats", "desired", "--no-progress"]) == 0
+    )
     assert [c.goal_stats for c in seen] == ["desired"]
     seen.clear()
     assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--no-progress"]) == 0
@@ -493,20 +550,52 @@ def test_cli_train_passes_the_learning_rate_batch_and_keep_top(tmp_path, monkeyp
     assert [c.drop_fails for c in seen] == [True, False]
     assert main(["train", "--out", str(tmp_path), "--drop-fails", "maybe"]) == 2
     seen.clear()
-    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--sparse-threshold", "0.05",
-                 "--no-progress"]) == 0
+    assert (
+        main(["train", "--reward", "sparse", "--out", str(tmp_path), "--sparse-threshold", "0.05", "--no-progress"])
+        == 0
+    )
     assert [c.sparse_threshold for c in seen] == [0.05]
     assert main(["train", "--out", str(tmp_path), "--sparse-threshold", "0"]) == 2
     seen.clear()
     assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--no-progress"]) == 0
-    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--human-fraction",
-                 "0.25", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--reward",
+                "sparse",
+                "--out",
+                str(tmp_path),
+                "--goals",
+                "mixed",
+                "--human-fraction",
+                "0.25",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert [(c.human_goals, c.human_fraction) for c in seen] == [(True, 0.5), (True, 0.25)]
     assert main(["train", "--out", str(tmp_path), "--goals", "mixed", "--human-fraction", "2"]) == 2
     assert main(["train", "--out", str(tmp_path), "--human-fraction", "0.5"]) == 2  # needs --goals mixed
     seen.clear()
-    assert main(["train", "--reward", "sparse", "--out", str(tmp_path), "--goals", "mixed", "--human-max-speed", "3",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--reward",
+                "sparse",
+                "--out",
+                str(tmp_path),
+                "--goals",
+                "mixed",
+                "--human-max-speed",
+                "3",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert [c.human_max_speed for c in seen] == [3.0]
     assert main(["train", "--out", str(tmp_path), "--goals", "upstream", "--human-max-speed", "3"]) == 2
     for bad in ("0", "-1", "nan", "fast"):
@@ -554,8 +643,9 @@ def test_keep_top_keeps_the_best_validated_epochs_only(tmp_path):
     # rows of epochs without a kept policy (a run from before keep_top, a fork's parent) do not crowd new ones out
     fresh = tmp_path / "fork"
     old_rows = [{"epoch": e, "success_01": 0.9, "success_005": 0.5, "drops": 0} for e in (1, 2, 3)]
-    _keep_top(fresh, policy, {"epoch": 4}, old_rows + [{"epoch": 4, "success_01": 0.3, "success_005": 0.1,
-                                                        "drops": 1}], k=2)
+    _keep_top(
+        fresh, policy, {"epoch": 4}, old_rows + [{"epoch": 4, "success_01": 0.3, "success_005": 0.1, "drops": 1}], k=2
+    )
     assert [d.name for d in fresh.iterdir()] == ["epoch_0004"]
     assert load_policy(tmp_path / TOP / "epoch_0004").metadata["metadata"]["epoch"] == 4
 
@@ -597,26 +687,57 @@ def test_tqc_recipe_builds_and_steps():
 def test_training_table_reads_the_curves(tmp_path):
     from efold_lib.train import PROGRESS_FIELDS, _write_progress, training_table
 
-    rows = [{"epoch": 1, "env_steps": 10000, "wall_clock_s": 3600.0, "success_01": 0.2, "success_005": 0.1,
-             "drops": 3, "standard_success": 0.3},
-            {"epoch": 2, "env_steps": 20000, "wall_clock_s": 7200.0, "success_01": 0.1, "success_005": 0.05,
-             "drops": 1, "standard_success": 0.4}]
+    rows = [
+        {
+            "epoch": 1,
+            "env_steps": 10000,
+            "wall_clock_s": 3600.0,
+            "success_01": 0.2,
+            "success_005": 0.1,
+            "drops": 3,
+            "standard_success": 0.3,
+        },
+        {
+            "epoch": 2,
+            "env_steps": 20000,
+            "wall_clock_s": 7200.0,
+            "success_01": 0.1,
+            "success_005": 0.05,
+            "drops": 1,
+            "standard_success": 0.4,
+        },
+    ]
     _write_progress(tmp_path / "ddpg_dense_seed7.csv", rows)
     table = training_table(tmp_path).splitlines()
     assert len(table) == 3 and set(PROGRESS_FIELDS) >= {"epoch", "env_steps"}
     assert table[2] == "| ddpg_dense_seed7 | 2 | 20,000 | 2.00 | 3 | 0.10 (0.20) | 0.05 | 1 | 0.40 (0.40) | - | - | - |"
-    _write_progress(tmp_path / "ddpg_dense_seed7.csv", rows + [dict(rows[1], epoch=3, wall_clock_s=9000.0,
-                                                                      success_01=0.6)])
-    assert training_table(tmp_path).splitlines()[2].endswith("| 2.50 | 2.50 | - |")  # first reached 0.25 and 0.5 at 2.5 h
+    _write_progress(
+        tmp_path / "ddpg_dense_seed7.csv", rows + [dict(rows[1], epoch=3, wall_clock_s=9000.0, success_01=0.6)]
+    )
+    assert (
+        training_table(tmp_path).splitlines()[2].endswith("| 2.50 | 2.50 | - |")
+    )  # first reached 0.25 and 0.5 at 2.5 h
 
 
 def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
     from efold_lib.train import _write_progress, seed_table
 
     def curve(name, successes, drops=0):
-        _write_progress(tmp_path / f"{name}.csv", [
-            {"epoch": 2 * (i + 1), "env_steps": 20000 * (i + 1), "wall_clock_s": 1800.0 * (i + 1), "success_01": s,
-             "success_005": 0.0, "drops": drops, "standard_success": s / 2} for i, s in enumerate(successes)])
+        _write_progress(
+            tmp_path / f"{name}.csv",
+            [
+                {
+                    "epoch": 2 * (i + 1),
+                    "env_steps": 20000 * (i + 1),
+                    "wall_clock_s": 1800.0 * (i + 1),
+                    "success_01": s,
+                    "success_005": 0.0,
+                    "drops": drops,
+                    "standard_success": s / 2,
+                }
+                for i, s in enumerate(successes)
+            ],
+        )
 
     curve("ddpg_sparse_seed0", [0.1, 0.5, 0.4, 0.9])  # longer: only its epoch-4 row counts
     curve("ddpg_sparse_seed1", [0.3, 0.2], drops=2)
@@ -629,8 +750,9 @@ def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
     rows = {line.split(" | ")[0][2:]: line for line in lines[2:]}
     assert set(rows) == {"ddpg_sparse", "ddpg_dense_recipe_clip", "ddpg_sparse_upstream_goals"}  # tqc: too short
     assert rows["ddpg_sparse_upstream_goals"].startswith("| ddpg_sparse_upstream_goals | 0 | 0.60 (0.60-0.60) |")
-    assert rows["ddpg_sparse"] == ("| ddpg_sparse | 0, 1 | 0.35 (0.20-0.50) | 0.40 (0.30-0.50) | 0.17 | 2 | 1.00 "
-                                   "| seed 2 (2) |")
+    assert rows["ddpg_sparse"] == (
+        "| ddpg_sparse | 0, 1 | 0.35 (0.20-0.50) | 0.40 (0.30-0.50) | 0.17 | 2 | 1.00 | seed 2 (2) |"
+    )
     assert rows["ddpg_dense_recipe_clip"].startswith("| ddpg_dense_recipe_clip | 0 | 0.10 (0.10-0.10) |")
 
 
@@ -638,10 +760,21 @@ def test_window_table_compares_runs_over_the_same_epochs(tmp_path):
     from efold_lib.train import _write_progress, window_table
 
     def curve(name, successes, drops, seconds_per_epoch):
-        _write_progress(tmp_path / f"{name}.csv", [
-            {"epoch": 2 * (i + 1), "env_steps": 20000 * (i + 1), "wall_clock_s": seconds_per_epoch * 2 * (i + 1),
-             "success_01": s, "success_005": s / 2, "drops": drops, "standard_success": s}
-            for i, s in enumerate(successes)])
+        _write_progress(
+            tmp_path / f"{name}.csv",
+            [
+                {
+                    "epoch": 2 * (i + 1),
+                    "env_steps": 20000 * (i + 1),
+                    "wall_clock_s": seconds_per_epoch * 2 * (i + 1),
+                    "success_01": s,
+                    "success_005": s / 2,
+                    "drops": drops,
+                    "standard_success": s,
+                }
+                for i, s in enumerate(successes)
+            ],
+        )
 
     curve("fork", [0.9, 0.2, 0.4, 0.6], drops=1, seconds_per_epoch=240.0)
     curve("control", [0.9, 0.5, 0.7, 0.3], drops=0, seconds_per_epoch=120.0)

@@ -19,8 +19,21 @@ from efold_lib.pong.game import GameEvent, Joystick, PongConfig, PongGame, predi
 from efold_lib.pong.match import CONTROL_MODES, PAPER_PONG, play_game, play_games, pong_markdown, pong_table
 from efold_lib.pong.player import StandInPlayer
 
-__all__ = ["CONTROL_MODES", "PAPER_PONG", "GameEvent", "Joystick", "PongApp", "PongConfig", "PongGame",
-           "StandInPlayer", "play_game", "play_games", "pong_markdown", "pong_table", "predict_intercept"]
+__all__ = [
+    "CONTROL_MODES",
+    "PAPER_PONG",
+    "GameEvent",
+    "Joystick",
+    "PongApp",
+    "PongConfig",
+    "PongGame",
+    "StandInPlayer",
+    "play_game",
+    "play_games",
+    "pong_markdown",
+    "pong_table",
+    "predict_intercept",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -43,11 +43,20 @@ def _feedback(args: argparse.Namespace) -> float:
 def _game_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball-speed", type=_positive_float, default=None, help="field heights per second (default 0.4)")
     p.add_argument("--paddle-size", type=_fraction, default=None, help="paddle length in field heights (default 0.2)")
-    p.add_argument("--range", dest="range_rad", type=_positive_float, default=None,
-                   help="joystick: block angle (rad) that puts the paddle at a wall (default 1.0)")
+    p.add_argument(
+        "--range",
+        dest="range_rad",
+        type=_positive_float,
+        default=None,
+        help="joystick: block angle (rad) that puts the paddle at a wall (default 1.0)",
+    )
     p.add_argument("--deadband", type=float, default=None, help="joystick dead-band (rad, default 0.02)")
-    p.add_argument("--feedback-gain", type=_gain, default=None,
-                   help="stand-in player's correction by eye per look, in [0, 1] (default 0: open loop)")
+    p.add_argument(
+        "--feedback-gain",
+        type=_gain,
+        default=None,
+        help="stand-in player's correction by eye per look, in [0, 1] (default 0: open loop)",
+    )
 
 
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
@@ -60,15 +69,23 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--games", type=int_at_least(1), default=5)
     p.add_argument("--seed", type=int_at_least(0), default=0, help="game i uses seed + i (same seeds in both modes)")
     _game_args(p)
-    p.add_argument("--json", default=None, metavar="OUT",
-                   help="write {games: [...], totals: {...}} to this JSON file ('-': stdout)")
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="OUT",
+        help="write {games: [...], totals: {...}} to this JSON file ('-': stdout)",
+    )
     p.set_defaults(func=_cmd_pong)
 
     q = sub.add_parser("pong-table", help="Table IV (Pong part): direct vs telemanipulated, sensors x policies")
     q.add_argument("--games", type=int_at_least(1), default=5)
     q.add_argument("--sensors", nargs="+", choices=("imu", "camera", "none"), default=["imu", "camera"])
-    q.add_argument("--policies", nargs="+", default=list(TABLE_IV_POLICIES),
-                   help=f"policies (default: {' '.join(TABLE_IV_POLICIES)}; missing ones are skipped)")
+    q.add_argument(
+        "--policies",
+        nargs="+",
+        default=list(TABLE_IV_POLICIES),
+        help=f"policies (default: {' '.join(TABLE_IV_POLICIES)}; missing ones are skipped)",
+    )
     q.add_argument("--seed", type=int_at_least(0), default=0)
     _game_args(q)
     q.add_argument("--out", type=Path, default=None, help="JSON file (default data/results/table4_pong.json)")
@@ -114,11 +131,26 @@ def _cmd_pong(args: argparse.Namespace) -> int:
     cfg, js = _config(args)
     if args.control == "telemanipulated":
         _load(args.policy)
-    res = play_games(args.control, args.sensor, args.policy, args.games, args.seed, cfg, js,
-                     progress=lambda s: print(s, file=sys.stderr), feedback_gain=_feedback(args))
-    res = {"control": args.control, "sensor": args.sensor,
-           "policy": args.policy if args.control == "telemanipulated" else None, "seed": args.seed,
-           "game": cfg.to_dict(), "feedback_gain": _feedback(args), **res}
+    res = play_games(
+        args.control,
+        args.sensor,
+        args.policy,
+        args.games,
+        args.seed,
+        cfg,
+        js,
+        progress=lambda s: print(s, file=sys.stderr),
+        feedback_gain=_feedback(args),
+    )
+    res = {
+        "control": args.control,
+        "sensor": args.sensor,
+        "policy": args.policy if args.control == "telemanipulated" else None,
+        "seed": args.seed,
+        "game": cfg.to_dict(),
+        "feedback_gain": _feedback(args),
+        **res,
+    }
     if args.json is not None:
         emit_json(res, args.json)
     print(json.dumps(res["totals"]), file=summary_stream(args.json))
@@ -129,7 +161,16 @@ def _cmd_table(args: argparse.Namespace) -> int:
     from efold_lib.pong.match import PONG_TABLE_DEFAULT, pong_markdown, pong_table
 
     cfg, js = _config(args)
-    res = pong_table(args.games, args.sensors, args.policies, args.seed, args.out or PONG_TABLE_DEFAULT, cfg, js,
-                     progress=lambda s: print(s, file=sys.stderr), feedback_gain=_feedback(args))
+    res = pong_table(
+        args.games,
+        args.sensors,
+        args.policies,
+        args.seed,
+        args.out or PONG_TABLE_DEFAULT,
+        cfg,
+        js,
+        progress=lambda s: print(s, file=sys.stderr),
+        feedback_gain=_feedback(args),
+    )
     print(pong_markdown(res))
     return 0

@@ -70,8 +70,17 @@ class PongConfig:
     """Time of one step (s): the control period."""
 
     def __post_init__(self) -> None:
-        for name in ("ball_speed", "paddle_size", "ball_radius", "serve_angle_deg", "bounce_angle_deg",
-                     "opponent_speed", "opponent_aim_deg", "serve_delay_s", "dt"):
+        for name in (
+            "ball_speed",
+            "paddle_size",
+            "ball_radius",
+            "serve_angle_deg",
+            "bounce_angle_deg",
+            "opponent_speed",
+            "opponent_aim_deg",
+            "serve_delay_s",
+            "dt",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"PongConfig.{name} must be a finite number, got {v!r}")
@@ -251,15 +260,30 @@ class PongGame:
     def state(self) -> dict[str, Any]:
         """The game's state as plain numbers."""
         b = self.ball
-        return {"t": self.t, "ball": (b.x, b.y), "velocity": (b.vx, b.vy), "player_y": self.player_y,
-                "opponent_y": self.opponent_y, "hits": self.hits, "failures": self.failures, "drops": self.drops,
-                "opponent_misses": self.opponent_misses, "over": self.over}
+        return {
+            "t": self.t,
+            "ball": (b.x, b.y),
+            "velocity": (b.vx, b.vy),
+            "player_y": self.player_y,
+            "opponent_y": self.opponent_y,
+            "hits": self.hits,
+            "failures": self.failures,
+            "drops": self.drops,
+            "opponent_misses": self.opponent_misses,
+            "over": self.over,
+        }
 
     def score(self) -> dict[str, Any]:
         """``{hits, failures, drops, opponent_misses, arrivals, steps, seconds}`` of the game so far."""
-        return {"hits": self.hits, "failures": self.failures, "drops": self.drops,
-                "opponent_misses": self.opponent_misses, "arrivals": self.arrivals, "steps": self.k,
-                "seconds": self.t}
+        return {
+            "hits": self.hits,
+            "failures": self.failures,
+            "drops": self.drops,
+            "opponent_misses": self.opponent_misses,
+            "arrivals": self.arrivals,
+            "steps": self.k,
+            "seconds": self.t,
+        }
 
     # ------------------------------------------------------------------ dynamics
     def _serve(self) -> None:
@@ -318,8 +342,12 @@ class PongGame:
                 self.events.append(GameEvent("hit", self.t, y_cross))
                 rest = (1.0 - frac) * c.dt
                 vy = c.ball_speed * math.tan(ang)
-                self.ball = _Ball(c.ball_speed * rest, reflect_into(y_cross + vy * rest, c.ball_radius,
-                                                                     1.0 - c.ball_radius), c.ball_speed, vy)
+                self.ball = _Ball(
+                    c.ball_speed * rest,
+                    reflect_into(y_cross + vy * rest, c.ball_radius, 1.0 - c.ball_radius),
+                    c.ball_speed,
+                    vy,
+                )
                 self._fix_vy_after_fold(y_cross, vy, rest)
             else:
                 self.failures += 1
@@ -336,8 +364,12 @@ class PongGame:
                 ang = math.radians(float(self.rng.uniform(-c.opponent_aim_deg, c.opponent_aim_deg)))
                 rest = (1.0 - frac) * c.dt
                 vy = c.ball_speed * math.tan(ang)
-                self.ball = _Ball(1.0 - c.ball_speed * rest, reflect_into(y_cross + vy * rest, c.ball_radius,
-                                                                           1.0 - c.ball_radius), -c.ball_speed, vy)
+                self.ball = _Ball(
+                    1.0 - c.ball_speed * rest,
+                    reflect_into(y_cross + vy * rest, c.ball_radius, 1.0 - c.ball_radius),
+                    -c.ball_speed,
+                    vy,
+                )
                 self._fix_vy_after_fold(y_cross, vy, rest)
                 self.events.append(GameEvent("opponent_hit", self.t, y_cross))
             else:
@@ -384,7 +416,7 @@ class PongGame:
         if w < 32 or h < 32:
             raise ValueError("render size must be at least 32x32")
         img = np.full((h, w, 3), 20, np.uint8)
-        img[:, w // 2: w // 2 + 1: 1, :] = 70  # centre line
+        img[:, w // 2 : w // 2 + 1 : 1, :] = 70  # centre line
         c = self.config
         pw = max(2, w // 60)
 
@@ -394,7 +426,7 @@ class PongGame:
             return slice(max(0, top), min(h, bot + 1))
 
         img[rows(self.player_y, 0.5 * c.paddle_size), 0:pw] = (66, 165, 245)
-        img[rows(self.opponent_y, 0.5 * c.paddle_size), w - pw:w] = (200, 200, 200)
+        img[rows(self.opponent_y, 0.5 * c.paddle_size), w - pw : w] = (200, 200, 200)
         b = self.ball
         r = max(2, int(round(c.ball_radius * h)))
         cx = int(round(b.x * (w - 1)))
@@ -409,6 +441,5 @@ class PongGame:
             col = (102, 187, 106) if i < self.hits else (239, 83, 80)
             xa = x0 + i * (s + 1)
             if 0 <= xa and xa + s < w:
-                img[2:2 + s, xa:xa + s] = col
+                img[2 : 2 + s, xa : xa + s] = col
         return img
-

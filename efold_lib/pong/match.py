@@ -36,8 +36,16 @@ from efold_lib.pong.game import Joystick, PongConfig, PongGame
 from efold_lib.pong.player import DEFAULT_FEEDBACK_GAIN, StandInPlayer
 from efold_lib.teleop.sources import finite_number
 
-__all__ = ["CONTROL_MODES", "PAPER_PONG", "PONG_SENSORS", "PONG_TABLE_DEFAULT", "play_game", "play_games",
-           "pong_markdown", "pong_table"]
+__all__ = [
+    "CONTROL_MODES",
+    "PAPER_PONG",
+    "PONG_SENSORS",
+    "PONG_TABLE_DEFAULT",
+    "play_game",
+    "play_games",
+    "pong_markdown",
+    "pong_table",
+]
 
 CONTROL_MODES: tuple[str, ...] = ("direct", "telemanipulated")
 PONG_SENSORS: tuple[str, ...] = ("imu", "camera", "none")
@@ -171,15 +179,35 @@ def play_game(
             if on_step is not None:
                 on_step(game, rec)
         timed_out = not game.over
-        out: dict[str, Any] = {"control": control, "sensor": sensor, "policy": pol_name if loop is not None else None,
-                               "seed": int(seed), **game.score(), "dropped": game.drops > 0,
-                               "timed_out": bool(timed_out),
-                               "paddle_rms_fh": float(np.sqrt(np.mean(err2))) if err2 else math.nan,
-                               "wall_s": time.perf_counter() - wall0}
+        out: dict[str, Any] = {
+            "control": control,
+            "sensor": sensor,
+            "policy": pol_name if loop is not None else None,
+            "seed": int(seed),
+            **game.score(),
+            "dropped": game.drops > 0,
+            "timed_out": bool(timed_out),
+            "paddle_rms_fh": float(np.sqrt(np.mean(err2))) if err2 else math.nan,
+            "wall_s": time.perf_counter() - wall0,
+        }
         if loop is not None:
             m = loop.metrics()
-            out.update({k: m.get(k) for k in ("mse", "mse_operator", "saturation_pct", "latency_steps", "loop_ms_p50",
-                                                  "loop_ms_p99", "overruns", "hold_events", "stopped_reason")})
+            out.update(
+                {
+                    k: m.get(k)
+                    for k in (
+                        "mse",
+                        "mse_operator",
+                        "saturation_pct",
+                        "latency_steps",
+                        "loop_ms_p50",
+                        "loop_ms_p99",
+                        "overruns",
+                        "hold_events",
+                        "stopped_reason",
+                    )
+                }
+            )
     finally:
         if loop is not None:
             loop.close()
@@ -219,14 +247,24 @@ def play_games(
     rows = []
     try:
         for i in range(games):
-            r = play_game(control, sensor, pol, seed=seed + i, config=config, joystick=joystick, env=env,
-                          feedback_gain=feedback_gain)
+            r = play_game(
+                control,
+                sensor,
+                pol,
+                seed=seed + i,
+                config=config,
+                joystick=joystick,
+                env=env,
+                feedback_gain=feedback_gain,
+            )
             if control == "telemanipulated" and isinstance(policy, str):
                 r["policy"] = policy
             rows.append(r)
             if progress is not None:
-                progress(f"{control} {sensor} {r['policy'] or ''} game {i + 1}/{games}: {r['hits']} hits, "
-                         f"{r['failures']} failures{' (drop)' if r['dropped'] else ''}")
+                progress(
+                    f"{control} {sensor} {r['policy'] or ''} game {i + 1}/{games}: {r['hits']} hits, "
+                    f"{r['failures']} failures{' (drop)' if r['dropped'] else ''}"
+                )
     finally:
         if env is not None:
             env.close()
@@ -239,10 +277,15 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     fails = sum(int(r["failures"]) for r in rows)
     drops = sum(int(r["drops"]) for r in rows)
     n = len(rows)
-    return {"games": n, "hits": hits, "failures": fails, "drops": drops,
-            "drop_rate": drops / n if n else math.nan,
-            "hit_rate": hits / (hits + fails) if hits + fails else math.nan,
-            "opponent_misses": sum(int(r["opponent_misses"]) for r in rows)}
+    return {
+        "games": n,
+        "hits": hits,
+        "failures": fails,
+        "drops": drops,
+        "drop_rate": drops / n if n else math.nan,
+        "hit_rate": hits / (hits + fails) if hits + fails else math.nan,
+        "opponent_misses": sum(int(r["opponent_misses"]) for r in rows),
+    }
 
 
 def pong_table(
@@ -292,25 +335,47 @@ def pong_table(
     best = next((r for r in rows if r["policy"] == "best" and r["sensor"] == "camera"), None)
     if best is not None and "camera" in direct:
         ratio = best["totals"]["hits_vs_direct"]
-        target = {"policy": "best", "sensor": "camera", "hits": best["totals"]["hits"],
-                  "direct_hits": direct["camera"]["hits"], "hits_vs_direct": ratio,
-                  "drops": best["totals"]["drops"],
-                  "met": bool(math.isfinite(ratio) and ratio >= 0.9 and best["totals"]["drops"] == 0)}
+        target = {
+            "policy": "best",
+            "sensor": "camera",
+            "hits": best["totals"]["hits"],
+            "direct_hits": direct["camera"]["hits"],
+            "hits_vs_direct": ratio,
+            "drops": best["totals"]["drops"],
+            "met": bool(math.isfinite(ratio) and ratio >= 0.9 and best["totals"]["drops"] == 0),
+        }
     import gymnasium
     import mujoco
 
     result = {
         "what": "EFOLD Table IV, Pong part: stand-in player, direct vs telemanipulated play on the same seeds",
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(), "python": platform.python_version(), "mujoco": mujoco.__version__,
-                    "gymnasium": gymnasium.__version__},
-        "games_per_condition": games, "seed": seed, "game": cfg.to_dict(),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "mujoco": mujoco.__version__,
+            "gymnasium": gymnasium.__version__,
+        },
+        "games_per_condition": games,
+        "seed": seed,
+        "game": cfg.to_dict(),
         "joystick": {"range_rad": js.range_rad, "deadband_rad": js.deadband_rad, "center": js.center},
         "player": StandInPlayer(js, seed=seed, feedback_gain=feedback_gain).describe(),
-        "rows": [{k: v for k, v in r.items() if k != "games"} | {"per_game": [
-            {k: g[k] for k in ("seed", "hits", "failures", "drops", "opponent_misses", "seconds", "paddle_rms_fh")}
-            for g in r["games"]]} for r in rows],
+        "rows": [
+            {k: v for k, v in r.items() if k != "games"}
+            | {
+                "per_game": [
+                    {
+                        k: g[k]
+                        for k in ("seed", "hits", "failures", "drops", "opponent_misses", "seconds", "paddle_rms_fh")
+                    }
+                    for g in r["games"]
+                ]
+            }
+            for r in rows
+        ],
         "paper": PAPER_PONG,
         "target": target,
         "missing_policies": missing,
@@ -328,23 +393,27 @@ def pong_table(
 def _player_line(player: dict[str, Any]) -> str:
     g = float(player.get("feedback_gain", 0.0))
     if g > 0:
-        return (f"Stand-in player: corrects by eye (feedback gain {g:g} per {player.get('look_s', 0.2):g} s look, "
-                f"at most {player.get('max_correction_rad', 0.0):g} rad), as a person watching the paddle would.")
+        return (
+            f"Stand-in player: corrects by eye (feedback gain {g:g} per {player.get('look_s', 0.2):g} s look, "
+            f"at most {player.get('max_correction_rad', 0.0):g} rad), as a person watching the paddle would."
+        )
     return "Stand-in player: open loop (aims the block, never corrects for where the paddle actually is)."
 
 
 def pong_markdown(result: dict[str, Any]) -> str:
     """The Pong table as Markdown: ours (stand-in player) next to the paper's (a human)."""
-    lines = [f"# Table IV (Pong part): {result['games_per_condition']} games per condition, stand-in player",
-             "",
-             f"Generated by `python -m efold_lib pong-table` on {result['machine']['processor']} "
-             f"({result['machine']['cpus']} CPUs), {result['created']}. Game seeds {result['seed']}.."
-             f"{result['seed'] + result['games_per_condition'] - 1}, the same for every row.",
-             "",
-             _player_line(result.get("player", {})),
-             "",
-             "| control | sensor | policy | hits | failures | drops | hits vs direct | paper hits / failures |",
-             "|---|---|---|---:|---:|---:|---:|---|"]
+    lines = [
+        f"# Table IV (Pong part): {result['games_per_condition']} games per condition, stand-in player",
+        "",
+        f"Generated by `python -m efold_lib pong-table` on {result['machine']['processor']} "
+        f"({result['machine']['cpus']} CPUs), {result['created']}. Game seeds {result['seed']}.."
+        f"{result['seed'] + result['games_per_condition'] - 1}, the same for every row.",
+        "",
+        _player_line(result.get("player", {})),
+        "",
+        "| control | sensor | policy | hits | failures | drops | hits vs direct | paper hits / failures |",
+        "|---|---|---|---:|---:|---:|---:|---|",
+    ]
     for r in result["rows"]:
         t = r["totals"]
         key = "direct" if r["control"] == "direct" else f"{r['policy']}+{r['sensor']}"
@@ -352,13 +421,18 @@ def pong_markdown(result: dict[str, Any]) -> str:
         ptxt = f"{paper['hits']} / {paper['failures']}" if paper else ("not in the paper" if result["paper"] else "")
         ratio = t.get("hits_vs_direct")
         rtxt = f"{100 * ratio:.0f} %" if isinstance(ratio, float) and math.isfinite(ratio) else "n/a"
-        lines.append(f"| {r['control']} | {r['sensor']} | {r['policy'] or '-'} | {t['hits']} | {t['failures']} | "
-                     f"{t['drops']} | {rtxt} | {ptxt} |")
+        lines.append(
+            f"| {r['control']} | {r['sensor']} | {r['policy'] or '-'} | {t['hits']} | {t['failures']} | "
+            f"{t['drops']} | {rtxt} | {ptxt} |"
+        )
     tg = result.get("target")
     if tg:
-        lines += ["", f"Target (best policy, camera: hits within 10 % of direct play, no drops): "
-                      f"{tg['hits']} vs {tg['direct_hits']} hits ({100 * tg['hits_vs_direct']:.0f} %), "
-                      f"{tg['drops']} drops: **{'met' if tg['met'] else 'not met'}**."]
+        lines += [
+            "",
+            f"Target (best policy, camera: hits within 10 % of direct play, no drops): "
+            f"{tg['hits']} vs {tg['direct_hits']} hits ({100 * tg['hits_vs_direct']:.0f} %), "
+            f"{tg['drops']} drops: **{'met' if tg['met'] else 'not met'}**.",
+        ]
     if not result["paper"]:
         lines += ["", f"No paper column: {_PAPER.missing or 'the paper numbers were not recorded with this table'}."]
     if result.get("missing_policies"):

@@ -60,13 +60,24 @@ class StandInPlayer:
         rest_fh: the paddle counts as at rest when it moved less than this between two looks (fh).
     """
 
-    def __init__(self, joystick: Joystick | None = None, seed: int = 0, look_s: float = 0.2,
-                 error_fh_per_s: float = 0.03, operator: StandInOperator | None = None,
-                 feedback_gain: float = DEFAULT_FEEDBACK_GAIN, max_correction_rad: float = 0.6,
-                 rest_fh: float = 0.02) -> None:
-        for name, v, lo in (("look_s", look_s, 0.0), ("error_fh_per_s", error_fh_per_s, None),
-                            ("feedback_gain", feedback_gain, None), ("max_correction_rad", max_correction_rad, None),
-                            ("rest_fh", rest_fh, None)):
+    def __init__(
+        self,
+        joystick: Joystick | None = None,
+        seed: int = 0,
+        look_s: float = 0.2,
+        error_fh_per_s: float = 0.03,
+        operator: StandInOperator | None = None,
+        feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
+        max_correction_rad: float = 0.6,
+        rest_fh: float = 0.02,
+    ) -> None:
+        for name, v, lo in (
+            ("look_s", look_s, 0.0),
+            ("error_fh_per_s", error_fh_per_s, None),
+            ("feedback_gain", feedback_gain, None),
+            ("max_correction_rad", max_correction_rad, None),
+            ("rest_fh", rest_fh, None),
+        ):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             if not ok or (v <= lo if lo is not None else v < 0):
                 raise ValueError(f"{name} must be {'> 0' if lo is not None else '>= 0'}, got {v!r}")
@@ -79,8 +90,9 @@ class StandInPlayer:
         self.feedback_gain = float(feedback_gain)
         self.max_correction_rad = float(max_correction_rad)
         self.rest_fh = float(rest_fh)
-        self.operator = operator or StandInOperator(seed=seed, start=self.joystick.center, pause_rate=0.0,
-                                                    target=self.joystick.center)
+        self.operator = operator or StandInOperator(
+            seed=seed, start=self.joystick.center, pause_rate=0.0, target=self.joystick.center
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -132,6 +144,12 @@ class StandInPlayer:
         return self.operator.angle(t)
 
     def describe(self) -> dict[str, Any]:
-        return {"seed": self.seed, "look_s": self.look_s, "error_fh_per_s": self.error_fh_per_s,
-                "feedback_gain": self.feedback_gain, "max_correction_rad": self.max_correction_rad,
-                "rest_fh": self.rest_fh, "operator": self.operator.describe()}
+        return {
+            "seed": self.seed,
+            "look_s": self.look_s,
+            "error_fh_per_s": self.error_fh_per_s,
+            "feedback_gain": self.feedback_gain,
+            "max_correction_rad": self.max_correction_rad,
+            "rest_fh": self.rest_fh,
+            "operator": self.operator.describe(),
+        }

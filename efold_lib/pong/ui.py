@@ -41,9 +41,17 @@ class PongApp:
         sources: the operator sources offered (see :class:`~efold_lib.teleop.ui.TeleopApp`).
     """
 
-    def __init__(self, policy: Any = "efold-authors", control: str = "telemanipulated",
-                 config: PongConfig | None = None, joystick: Joystick | None = None, seed: int = 0,
-                 size: int = 240, render: bool = True, sources: tuple[str, ...] | None = None) -> None:
+    def __init__(
+        self,
+        policy: Any = "efold-authors",
+        control: str = "telemanipulated",
+        config: PongConfig | None = None,
+        joystick: Joystick | None = None,
+        seed: int = 0,
+        size: int = 240,
+        render: bool = True,
+        sources: tuple[str, ...] | None = None,
+    ) -> None:
         import ipywidgets as W
 
         from efold_lib.teleop.ui import TeleopApp, encode_image
@@ -63,8 +71,9 @@ class PongApp:
         self.teleop.loop.view = self._view
         self._paddle_angle = self.joystick.center
 
-        self.control = W.ToggleButtons(options=list(CONTROL_MODES), value=control, description="control",
-                                       style={"description_width": "60px"})
+        self.control = W.ToggleButtons(
+            options=list(CONTROL_MODES), value=control, description="control", style={"description_width": "60px"}
+        )
         self.new_game_button = W.Button(description="New game", icon="repeat")
         self.new_game_button.on_click(lambda _: self.teleop._safe(self.new_game))
         self.game_image = W.Image(format="jpeg", width=int(size * 4 / 3), height=size)
@@ -74,16 +83,18 @@ class PongApp:
         t = self.teleop
         t.actions.update(start=self.start, reset=self.new_game, close=self.close)  # the buttons act on the game
         side = [t.chart_image, t.legend] + ([t.browser_camera] if t.browser_camera is not None else [])
-        self.widget = W.VBox([
-            W.HBox([self.control, self.new_game_button]),
-            W.HBox([self.game_image, t.image]),
-            self.score,
-            W.VBox([t.slider, t.slider_help]),
-            W.HBox([t.dropdown, t.lead_slider, t.leash_slider]),
-            t.buttons,
-            W.HBox(side),
-            t.status,
-        ])
+        self.widget = W.VBox(
+            [
+                W.HBox([self.control, self.new_game_button]),
+                W.HBox([self.game_image, t.image]),
+                self.score,
+                W.VBox([t.slider, t.slider_help]),
+                W.HBox([t.dropdown, t.lead_slider, t.leash_slider]),
+                t.buttons,
+                W.HBox(side),
+                t.status,
+            ]
+        )
         self._game_w, self._game_h = int(size * 4 / 3), int(size)
         self._show_game()
 
@@ -129,10 +140,18 @@ class PongApp:
     def result(self) -> dict[str, Any]:
         """The game's score plus the loop's timing and the view's frame rate."""
         m = self.teleop.metrics()
-        return {**self.game.score(), "over": self.game.over, "control": self.control.value,
-                "source": m.get("source"), "loop_ms_p50": m.get("loop_ms_p50"), "loop_ms_p99": m.get("loop_ms_p99"),
-                "overruns": m.get("overruns"), "fps": m.get("fps"), "frames": m.get("frames"),
-                "render_error": m.get("render_error")}
+        return {
+            **self.game.score(),
+            "over": self.game.over,
+            "control": self.control.value,
+            "source": m.get("source"),
+            "loop_ms_p50": m.get("loop_ms_p50"),
+            "loop_ms_p99": m.get("loop_ms_p99"),
+            "overruns": m.get("overruns"),
+            "fps": m.get("fps"),
+            "frames": m.get("frames"),
+            "render_error": m.get("render_error"),
+        }
 
     def close(self) -> None:
         """Stop and close the game and its teleoperation app (also from the Close button). Idempotent."""
@@ -163,9 +182,11 @@ class PongApp:
         self.game_image.value = self._encode(self.game.render(self._game_w, self._game_h), "jpeg")
         g = self.game
         state = "<b style='color:#b00'>GAME OVER</b>" if g.over else ""
-        self.score.value = (f"<b>{self.control.value}</b> | hits <b style='color:#2e7d32'>{g.hits}</b> | failures "
-                            f"<b style='color:#c62828'>{g.failures}</b> | drops {g.drops} | ball {g.arrivals}"
-                            f"/{g.config.balls} | t {g.t:.1f} s {state}")
+        self.score.value = (
+            f"<b>{self.control.value}</b> | hits <b style='color:#2e7d32'>{g.hits}</b> | failures "
+            f"<b style='color:#c62828'>{g.failures}</b> | drops {g.drops} | ball {g.arrivals}"
+            f"/{g.config.balls} | t {g.t:.1f} s {state}"
+        )
 
     def _ipython_display_(self) -> None:  # pragma: no cover - Jupyter only
         from IPython.display import display

@@ -11,10 +11,11 @@ epoch ``N`` on (a schedule by epoch, e.g. the learning rate 1e-3 -> 3e-4 -> 1e-4
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 RECIPES_DIR = Path(__file__).resolve().parent
 NOT_IN_RECIPES = ("seed", "recipe", "overrides")
@@ -85,9 +86,17 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     unknown = sorted(set(settings) - known)
     missing = sorted(known - set(settings))
     if unknown or missing:
-        raise RecipeError(f"recipe {path}: " + "; ".join(
-            part for part in (f"unknown settings {unknown}" if unknown else "",
-                              f"settings left out {missing}" if missing else "") if part))
+        raise RecipeError(
+            f"recipe {path}: "
+            + "; ".join(
+                part
+                for part in (
+                    f"unknown settings {unknown}" if unknown else "",
+                    f"settings left out {missing}" if missing else "",
+                )
+                if part
+            )
+        )
     stages, last = [], 1
     for i, raw in enumerate(data.get("stage", [])):
         raw = dict(raw)
@@ -125,8 +134,10 @@ def describe() -> str:
     lines = []
     for name in available():
         r = load_recipe(name)
-        stages = ", ".join(f"{s.from_epoch}: " + " ".join(f"{k}={v}" for k, v in s.settings.items())
-                           for s in r.stages)
-        lines.append(f"{name}: {r.settings['epochs']} epochs, reward {r.settings['reward']}"
-                     + (f"; from epoch {stages}" if stages else "") + f" -- {r.description}")
+        stages = ", ".join(f"{s.from_epoch}: " + " ".join(f"{k}={v}" for k, v in s.settings.items()) for s in r.stages)
+        lines.append(
+            f"{name}: {r.settings['epochs']} epochs, reward {r.settings['reward']}"
+            + (f"; from epoch {stages}" if stages else "")
+            + f" -- {r.description}"
+        )
     return "\n".join(lines)

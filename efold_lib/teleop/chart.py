@@ -45,11 +45,13 @@ def _near(value: float, ref: float) -> float:
 def legend_html(seconds: float, y_range: tuple[float, float]) -> str:
     """The chart's legend line in the palette's colours."""
     lo, hi = y_range
-    return (f"<span style='color:{PALETTE['block']}'><b>block angle</b></span> &nbsp; "
-            f"<span style='color:{PALETTE['goal']}'><b>goal</b></span> &nbsp; "
-            f"<span style='color:{PALETTE['operator']}'><b>operator</b></span> &nbsp; "
-            f"<span style='background:{PALETTE['hold']}'>HOLD</span><br>"
-            f"last {seconds:.0f} s, {lo:+.2f} .. {hi:+.2f} rad (grid every pi/2; one unwrapped scale)")
+    return (
+        f"<span style='color:{PALETTE['block']}'><b>block angle</b></span> &nbsp; "
+        f"<span style='color:{PALETTE['goal']}'><b>goal</b></span> &nbsp; "
+        f"<span style='color:{PALETTE['operator']}'><b>operator</b></span> &nbsp; "
+        f"<span style='background:{PALETTE['hold']}'>HOLD</span><br>"
+        f"last {seconds:.0f} s, {lo:+.2f} .. {hi:+.2f} rad (grid every pi/2; one unwrapped scale)"
+    )
 
 
 class StripChart:
@@ -139,7 +141,7 @@ class StripChart:
             x = np.linspace(0, w - 1, self.n)[-m:].round().astype(int)
             hold = np.asarray(self.hold, dtype=bool)
             for j in np.flatnonzero(hold):
-                img[:, x[j]: x[j] + max(1, w // self.n + 1)] = rgb("hold")
+                img[:, x[j] : x[j] + max(1, w // self.n + 1)] = rgb("hold")
         for level in np.arange(math.ceil(lo / (math.pi / 2)), math.floor(hi / (math.pi / 2)) + 1) * (math.pi / 2):
             r = int(round((h - 1) - (level - lo) / (hi - lo) * (h - 1)))
             if 0 <= r < h:

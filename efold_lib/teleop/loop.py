@@ -19,7 +19,8 @@ late is **late** (the schedule then resyncs instead of bursting).
 importing torch, MuJoCo and the sensors that is about 200,000 objects, and one such collection took 83 ms
 on the 2-core test machine, once every 28,000 steps or so (about 19 minutes of teleoperation): the one
 overrun of the first 30-minute soaks. With ``freeze_gc=True`` (default) :meth:`run` and :meth:`run_async`
-call :func:`gc.collect` and then :func:`gc.freeze` when they start (before the first deadline), which moves every object that exists then into a permanent
+call :func:`gc.collect` and then :func:`gc.freeze` when they start (before the first deadline), which moves every object
+that exists then into a permanent
 generation the collector no longer walks; a full collection then walks only what the session itself made
 (its records). Objects are still freed by reference counting as usual; only reference cycles among the
 frozen objects would wait for :func:`gc.unfreeze`.
@@ -163,8 +164,9 @@ def session_metrics(
     return out
 
 
-def timing_verdict(m: dict[str, Any], target_ms: float = 10.0, load: float | None = None,
-                   cores: int | None = None) -> str:
+def timing_verdict(
+    m: dict[str, Any], target_ms: float = 10.0, load: float | None = None, cores: int | None = None
+) -> str:
     """A sentence on a session's compute-time p99 (``m["loop_ms_p99"]``, ``m["overruns"]``) against ``target_ms``.
 
     A miss names the machine's load (``load``: the 1-minute load average, default :func:`os.getloadavg`; ``cores``:
@@ -181,10 +183,12 @@ def timing_verdict(m: dict[str, Any], target_ms: float = 10.0, load: float | Non
     if load is None:
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     cores = cores or os.cpu_count() or 1
-    why = (f"the machine was busy (load average {load:.1f} on {cores} cores): other processes preempted the loop, so "
-           "this p99 measures the machine, not the loop; rerun on an idle machine to check the target"
-           if math.isfinite(load) and load >= 0.75 * cores else
-           f"the machine was not busy (load average {load:.1f} on {cores} cores): the loop itself is too slow here")
+    why = (
+        f"the machine was busy (load average {load:.1f} on {cores} cores): other processes preempted the loop, so "
+        "this p99 measures the machine, not the loop; rerun on an idle machine to check the target"
+        if math.isfinite(load) and load >= 0.75 * cores
+        else f"the machine was not busy (load average {load:.1f} on {cores} cores): the loop itself is too slow here"
+    )
     return f"p99 {p99:.1f} ms misses the {target_ms:g} ms target ({over} overruns of the 40 ms budget); {why}"
 
 
@@ -274,8 +278,10 @@ class TeleopLoop:
         if hasattr(self.source, "reset"):
             self.source.reset()
         start = self.initial_angle
-        obs, info = self.env.reset(seed=self.seed, options={"initial_angle": 0.0 if start is None else start,
-                                                             "goal_angle": 0.0 if start is None else start})
+        obs, info = self.env.reset(
+            seed=self.seed,
+            options={"initial_angle": 0.0 if start is None else start, "goal_angle": 0.0 if start is None else start},
+        )
         self.obs = obs
         self.block_angle = float(info["angle"])
         self.safety.reset(self.block_angle)
@@ -341,8 +347,9 @@ class TeleopLoop:
         logged = len(events)
         cmd: Command = self.source.read(t)
         sensor_ms = 1000.0 * (clock.now() - t0)
-        out = self.safety.update(cmd.value, t, self.block_angle, fresh=cmd.fresh, stale=cmd.stale,
-                                 source=cmd.source if cmd.source else None)
+        out = self.safety.update(
+            cmd.value, t, self.block_angle, fresh=cmd.fresh, stale=cmd.stale, source=cmd.source if cmd.source else None
+        )
         events += out.events
         dropped = diverged = tipped = False
         action = None
@@ -351,7 +358,7 @@ class TeleopLoop:
         else:
             obs = self.env.set_goal(out.goal)
             action = np.asarray(self.policy.act(obs), dtype=np.float64)
-            obs, _, terminated, _, info = self.env.step(action)
+            obs, _, _terminated, _, info = self.env.step(action)
             self.obs = obs
             self.block_angle = float(info["angle"])
             dropped, diverged = bool(info["dropped"]), bool(info["diverged"])
@@ -366,14 +373,35 @@ class TeleopLoop:
             elif diverged:
                 why = "diverged: MuJoCo state reset"
             else:
-                why = (f"tipped: the block turned over on the palm (tilted more than {math.degrees(self.tip_tilt):.0f}"
-                       f" deg for {self.tip_steps} steps)")
+                why = (
+                    f"tipped: the block turned over on the palm (tilted more than {math.degrees(self.tip_tilt):.0f}"
+                    f" deg for {self.tip_steps} steps)"
+                )
             events.append(why)
             self.safety.events.append((t, why))
             self.stop(why + "; press Reset")
-        rec = StepRecord(self.k, t, cmd.source, cmd.value, out.goal, self.block_angle, cmd.true_angle, cmd.fresh,
-                         cmd.stale, out.hold, out.estop, out.rejected, saturation, compute_ms, dropped, diverged,
-                         events, action, sensor_ms, tipped)
+        rec = StepRecord(
+            self.k,
+            t,
+            cmd.source,
+            cmd.value,
+            out.goal,
+            self.block_angle,
+            cmd.true_angle,
+            cmd.fresh,
+            cmd.stale,
+            out.hold,
+            out.estop,
+            out.rejected,
+            saturation,
+            compute_ms,
+            dropped,
+            diverged,
+            events,
+            action,
+            sensor_ms,
+            tipped,
+        )
         if not out.estop:
             self.records.append(rec)
             if self.keep_actions and action is not None:
@@ -386,11 +414,23 @@ class TeleopLoop:
             if self.max_records is not None and len(self.records) > self.max_records + 500:
                 cut = len(self.records) - self.max_records  # trim in chunks: amortised O(1) per step
                 del self.records[:cut]
-                del self.actions[:max(0, len(self.actions) - self.max_records)]
+                del self.actions[: max(0, len(self.actions) - self.max_records)]
                 self.trimmed += cut
         if self.log is not None:
-            self.log.write_step(rec.step, t, cmd.source, cmd.value, out.goal, self.block_angle, cmd.true_angle,
-                                saturation, out.hold, out.estop, compute_ms, events[logged:])
+            self.log.write_step(
+                rec.step,
+                t,
+                cmd.source,
+                cmd.value,
+                out.goal,
+                self.block_angle,
+                cmd.true_angle,
+                saturation,
+                out.hold,
+                out.estop,
+                compute_ms,
+                events[logged:],
+            )
         if self.view is not None:
             self.view(rec, self)
         return rec
@@ -402,8 +442,9 @@ class TeleopLoop:
             gc.collect()  # no full-collection pause mid-session (see the module docstring)
             gc.freeze()
 
-    def run(self, seconds: float, realtime: bool = False, should_stop: Callable[[], bool] | None = None
-            ) -> dict[str, Any]:
+    def run(
+        self, seconds: float, realtime: bool = False, should_stop: Callable[[], bool] | None = None
+    ) -> dict[str, Any]:
         """Run ``seconds`` of control time (``round(seconds / DT)`` steps) or until stopped; returns :meth:`metrics`.
 
         ``realtime``: sleep on the clock to each 40 ms deadline; otherwise run as fast as possible. While
@@ -486,10 +527,14 @@ class TeleopLoop:
     def timing(self, last: int | None = 250) -> dict[str, float]:
         """Cheap live numbers over the ``last`` steps (all when ``None``): ``p50``, ``p99`` compute (ms), ``overruns``
         (all steps), ``seconds`` of control time. No FFT: fit for a status line refreshed several times a second."""
-        recs = self.records if last is None else self.records[-int(last):]
+        recs = self.records if last is None else self.records[-int(last) :]
         c = np.fromiter((r.compute_ms for r in recs), dtype=np.float64, count=len(recs))
-        return {"p50": _percentile(c, 50), "p99": _percentile(c, 99), "overruns": int(self.overrun_total),
-                "seconds": self.k * DT}
+        return {
+            "p50": _percentile(c, 50),
+            "p99": _percentile(c, 99),
+            "overruns": int(self.overrun_total),
+            "seconds": self.k * DT,
+        }
 
     def metrics(self) -> dict[str, Any]:
         """Loop timing, tracking and safety numbers of the session so far (JSON-able)."""
@@ -511,20 +556,22 @@ class TeleopLoop:
         }
         out.update(session_metrics(a["goal"], a["angle"], a["actions"], a["true_angle"]))
         s = self.safety
-        out.update({
-            "dropped": bool(self.dropped_any),
-            "diverged": bool(self.diverged_any),
-            "tipped": bool(self.tipped_any),
-            "hold_events": int(s.hold_events),
-            "hold_steps": int(np.count_nonzero(a["hold"])),
-            "fresh_pct": float(100.0 * np.mean(a["fresh"])) if a["fresh"].size else math.nan,
-            "rejected": int(s.rejected),
-            "switches": int(s.switches),
-            "rate_limited_steps": int(s.limited_steps),
-            "leashed_steps": int(s.leashed_steps),
-            "estop": bool(s.estopped),
-            "stopped_reason": self.stopped_reason,
-        })
+        out.update(
+            {
+                "dropped": bool(self.dropped_any),
+                "diverged": bool(self.diverged_any),
+                "tipped": bool(self.tipped_any),
+                "hold_events": int(s.hold_events),
+                "hold_steps": int(np.count_nonzero(a["hold"])),
+                "fresh_pct": float(100.0 * np.mean(a["fresh"])) if a["fresh"].size else math.nan,
+                "rejected": int(s.rejected),
+                "switches": int(s.switches),
+                "rate_limited_steps": int(s.limited_steps),
+                "leashed_steps": int(s.leashed_steps),
+                "estop": bool(s.estopped),
+                "stopped_reason": self.stopped_reason,
+            }
+        )
         if self.render_ms:
             r = np.asarray(self.render_ms)
             out["render_ms_p50"] = _percentile(r, 50)

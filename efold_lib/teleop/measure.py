@@ -31,8 +31,16 @@ from efold_lib.teleop.runlog import RunLog
 from efold_lib.teleop.safety import SafetyConfig, SafetyLayer
 from efold_lib.teleop.sources import make_source
 
-__all__ = ["TABLE_IV_DEFAULT", "TABLE_IV_MD", "run_session", "table_iv", "table_iv_markdown", "table_iv_path",
-           "write_json", "write_table_iv_markdown"]
+__all__ = [
+    "TABLE_IV_DEFAULT",
+    "TABLE_IV_MD",
+    "run_session",
+    "table_iv",
+    "table_iv_markdown",
+    "table_iv_path",
+    "write_json",
+    "write_table_iv_markdown",
+]
 
 TABLE_IV_DEFAULT = RESULTS_DIR / "table4_telemanipulation.json"
 
@@ -51,8 +59,19 @@ def table_iv_path(lead_s: float = 0.0, leash: float = 0.0) -> Path:
         return TABLE_IV_DEFAULT
     tail = (f"_lead{float(lead_s):g}" if lead_s else "") + (f"_leash{float(leash):g}" if leash else "")
     return RESULTS_DIR / f"table4_telemanipulation{tail}.json"
-TABLE_METRICS = ("mse", "mse_operator", "saturation_pct", "latency_steps", "latency_s", "loop_ms_p50", "loop_ms_p99",
-                 "overruns", "hold_events")
+
+
+TABLE_METRICS = (
+    "mse",
+    "mse_operator",
+    "saturation_pct",
+    "latency_steps",
+    "latency_s",
+    "loop_ms_p50",
+    "loop_ms_p99",
+    "overruns",
+    "hold_events",
+)
 
 
 def _load_policy(policy: Any) -> tuple[Any, str]:
@@ -93,10 +112,19 @@ def run_session(
         src = source
     run_log = None
     if log is not None:
-        run_log = RunLog(log, meta={"source": src.name, "policy": pol_name, "seed": seed, "seconds": seconds,
-                                    "realtime": realtime})
-    loop = TeleopLoop(pol, src, env=env, safety=safety, clock=clock or MonotonicClock(), log=run_log, seed=seed,
-                      max_records=max_records)
+        run_log = RunLog(
+            log, meta={"source": src.name, "policy": pol_name, "seed": seed, "seconds": seconds, "realtime": realtime}
+        )
+    loop = TeleopLoop(
+        pol,
+        src,
+        env=env,
+        safety=safety,
+        clock=clock or MonotonicClock(),
+        log=run_log,
+        seed=seed,
+        max_records=max_records,
+    )
     try:
         m = loop.run(seconds, realtime=realtime)
     finally:
@@ -116,8 +144,6 @@ def _mean_std(values: Sequence[float]) -> dict[str, float]:
     if not a.size:
         return {"mean": math.nan, "std": math.nan, "n": 0}
     return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0, "n": int(a.size)}
-
-
 
 
 def table_iv(
@@ -183,26 +209,47 @@ def table_iv(
                         a = loop.arrays()
                         traces.setdefault(key, []).append({k: a[k] for k in ("t", "goal", "angle", "true_angle")})
                     if progress is not None:
-                        progress(f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}, "
-                                 f"tipped {m.get('tipped', False)}")
+                        progress(
+                            f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}, "
+                            f"tipped {m.get('tipped', False)}"
+                        )
                 cell = {name: _mean_std([r.get(name) for r in runs]) for name in TABLE_METRICS}
                 drops = sum(bool(r["dropped"]) for r in runs)
                 tips = sum(bool(r.get("tipped")) for r in runs)
-                cell.update({"drops": drops, "drop_rate": drops / max(1, len(runs)), "tips": tips,
-                             "failures": drops + tips, "tests": runs})
+                cell.update(
+                    {
+                        "drops": drops,
+                        "drop_rate": drops / max(1, len(runs)),
+                        "tips": tips,
+                        "failures": drops + tips,
+                        "tests": runs,
+                    }
+                )
                 cells[key] = cell
     finally:
         env.close()
     result: dict[str, Any] = {
         "what": "EFOLD Table IV, telemanipulation part: stand-in operator through simulated sensors",
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "config": {"tests": int(tests), "seconds": float(seconds), "sensors": list(sensors),
-                   "policies": list(policies), "seed": int(seed), "mode": "fast (no real-time pacing)",
-                   "lead_s": float(lead_s), "leash": float(leash),
-                   "units": {"mse": "rad^2 (block vs goal sent)", "mse_operator": "rad^2 (block vs operator's true angle)",
-                             "saturation_pct": "% of actuator-steps with |a| >= 0.99",
-                             "latency_steps": "steps of phase lag (positive = block behind goal)",
-                             "latency_s": "s", "loop_ms_p50": "ms compute per step", "loop_ms_p99": "ms"}},
+        "config": {
+            "tests": int(tests),
+            "seconds": float(seconds),
+            "sensors": list(sensors),
+            "policies": list(policies),
+            "seed": int(seed),
+            "mode": "fast (no real-time pacing)",
+            "lead_s": float(lead_s),
+            "leash": float(leash),
+            "units": {
+                "mse": "rad^2 (block vs goal sent)",
+                "mse_operator": "rad^2 (block vs operator's true angle)",
+                "saturation_pct": "% of actuator-steps with |a| >= 0.99",
+                "latency_steps": "steps of phase lag (positive = block behind goal)",
+                "latency_s": "s",
+                "loop_ms_p50": "ms compute per step",
+                "loop_ms_p99": "ms",
+            },
+        },
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "wall_s": time.perf_counter() - t_start,
         "missing_policies": missing,
@@ -216,11 +263,20 @@ def table_iv(
         result["config"]["policies"] = order
         result["created"] = previous["created"]
         result["wall_s"] = previous.get("wall_s", math.nan)
-        result["remeasured"] = {**previous.get("remeasured", {}),
-                                **{name: {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                                          "wall_s": time.perf_counter() - t_start} for name in loaded}}
-        result["missing_policies"] = {**{k: v for k, v in previous.get("missing_policies", {}).items()
-                                         if k not in redone}, **missing}
+        result["remeasured"] = {
+            **previous.get("remeasured", {}),
+            **{
+                name: {
+                    "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                    "wall_s": time.perf_counter() - t_start,
+                }
+                for name in loaded
+            },
+        }
+        result["missing_policies"] = {
+            **{k: v for k, v in previous.get("missing_policies", {}).items() if k not in redone},
+            **missing,
+        }
     if out is not None:
         write_json(result, out)
         result["path"] = str(out)
@@ -249,29 +305,36 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
     for res in results:
         cfg = res["config"]
         lead, leash = _setting(res)
-        lines.append(f"* lead {lead:g} s, leash {leash:g} rad: generated by `python -m efold_lib teleop-table "
-                     f"--tests {cfg['tests']} --seconds {cfg['seconds']:g}"
-                     + (f" --lead {lead:g}" if lead else "") + (f" --leash {leash:g}" if leash else "")
-                     + f" --policies {' '.join(cfg['policies'])}` on {res['machine'].get('platform', '?')} "
-                     f"({res['machine'].get('cpus', '?')} CPUs), {res['created']}, {res.get('wall_s', math.nan):.0f} s; "
-                     f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row."
-                     + "".join(f" Rows of `{name}` re-measured {r['created']} (`--merge --policies {name}`)."
-                               for name, r in res.get("remeasured", {}).items()))
-    lines += ["",
-              "MSE in rad^2 of the wrapped angle error per test, then mean / median / worst over the tests; *vs "
-              "operator* compares the robot's block with the operator's true angle (what a lead must be judged by), "
-              "*vs goal* with the goal the loop sent. Lag: behind the operator, from the phase at the dominant "
-              "frequency. Loop: compute per 40 ms step (sensor + safety + policy + 20 physics substeps), mean over "
-              "the tests of each test's p50 and p99, fast mode. A test ends early when the block drops or turns over on "
-              "the palm (*tipped*: tilted over 60 degrees for 0.2 s); its MSE covers the steps before.",
-              "",
-              "*95 % CI*: percentile bootstrap of the mean over the tests (metrics.bootstrap_mean_ci). Leash: the goal "
-              "sent stays this close to the block (SafetyConfig.leash; 0: off).",
-              "",
-              "| sensor | policy | lead (s) | leash (rad) | tests | MSE vs operator mean / median / worst | "
-              "95 % CI of the mean | MSE vs goal (mean) | saturation % | drops | tipped | lag (s) | "
-              "loop p50 / p99 (ms) |",
-              "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---|"]
+        lines.append(
+            f"* lead {lead:g} s, leash {leash:g} rad: generated by `python -m efold_lib teleop-table "
+            f"--tests {cfg['tests']} --seconds {cfg['seconds']:g}"
+            + (f" --lead {lead:g}" if lead else "")
+            + (f" --leash {leash:g}" if leash else "")
+            + f" --policies {' '.join(cfg['policies'])}` on {res['machine'].get('platform', '?')} "
+            f"({res['machine'].get('cpus', '?')} CPUs), {res['created']}, {res.get('wall_s', math.nan):.0f} s; "
+            f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row."
+            + "".join(
+                f" Rows of `{name}` re-measured {r['created']} (`--merge --policies {name}`)."
+                for name, r in res.get("remeasured", {}).items()
+            )
+        )
+    lines += [
+        "",
+        "MSE in rad^2 of the wrapped angle error per test, then mean / median / worst over the tests; *vs "
+        "operator* compares the robot's block with the operator's true angle (what a lead must be judged by), "
+        "*vs goal* with the goal the loop sent. Lag: behind the operator, from the phase at the dominant "
+        "frequency. Loop: compute per 40 ms step (sensor + safety + policy + 20 physics substeps), mean over "
+        "the tests of each test's p50 and p99, fast mode. A test ends early when the block drops or turns over on "
+        "the palm (*tipped*: tilted over 60 degrees for 0.2 s); its MSE covers the steps before.",
+        "",
+        "*95 % CI*: percentile bootstrap of the mean over the tests (metrics.bootstrap_mean_ci). Leash: the goal "
+        "sent stays this close to the block (SafetyConfig.leash; 0: off).",
+        "",
+        "| sensor | policy | lead (s) | leash (rad) | tests | MSE vs operator mean / median / worst | "
+        "95 % CI of the mean | MSE vs goal (mean) | saturation % | drops | tipped | lag (s) | "
+        "loop p50 / p99 (ms) |",
+        "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---|",
+    ]
     for res in results:
         lead, leash = _setting(res)
         for key, cell in res["cells"].items():
@@ -285,13 +348,19 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             p99 = _stats([t.get("loop_ms_p99") for t in tests])[0]
             tips = cell.get("tips", "n/a")  # tables from before the loop stopped on a turned-over block: not counted
             lo, hi = bootstrap_mean_ci(_finite([t.get("mse_operator") for t in tests]))
-            lines.append(f"| {sensor} | {policy} | {lead:g} | {leash:g} | {len(tests)} | "
-                         f"{op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | {lo:.4f} - {hi:.4f} | {goal_mean:.4f} | "
-                         f"{sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |")
+            lines.append(
+                f"| {sensor} | {policy} | {lead:g} | {leash:g} | {len(tests)} | "
+                f"{op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | {lo:.4f} - {hi:.4f} | {goal_mean:.4f} | "
+                f"{sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |"
+            )
     lines += _lead_effect_lines(results)
-    lines += ["", f"The paper's best human-online MSE (dense policy + camera, a person operating): "
-                  f"{PAPER_BEST_HUMAN_ONLINE_MSE:g} (its Table IV)." if PAPER_BEST_HUMAN_ONLINE_MSE is not None
-              else f"No paper number: {_PAPER.missing}."]
+    lines += [
+        "",
+        f"The paper's best human-online MSE (dense policy + camera, a person operating): "
+        f"{PAPER_BEST_HUMAN_ONLINE_MSE:g} (its Table IV)."
+        if PAPER_BEST_HUMAN_ONLINE_MSE is not None
+        else f"No paper number: {_PAPER.missing}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -299,15 +368,28 @@ class MergeError(ValueError):
     """``table_iv(merge=True)`` cannot merge into ``out``: it was measured with other settings."""
 
 
-def _mergeable(out: str | os.PathLike[str] | None, tests: int, seconds: float, seed: int, sensors: Sequence[str],
-               lead_s: float, leash: float) -> dict[str, Any]:
+def _mergeable(
+    out: str | os.PathLike[str] | None,
+    tests: int,
+    seconds: float,
+    seed: int,
+    sensors: Sequence[str],
+    lead_s: float,
+    leash: float,
+) -> dict[str, Any]:
     """The existing result in ``out`` that :func:`table_iv` may merge re-measured cells into."""
     if out is None or not Path(out).exists():
         raise FileNotFoundError(f"nothing to merge into: {out} does not exist (run the whole table first)")
     prev = json.loads(Path(out).read_text(encoding="utf-8"))
     cfg = prev.get("config", {})
-    want = {"tests": int(tests), "seconds": float(seconds), "seed": int(seed), "sensors": list(sensors),
-            "lead_s": float(lead_s), "leash": float(leash)}
+    want = {
+        "tests": int(tests),
+        "seconds": float(seconds),
+        "seed": int(seed),
+        "sensors": list(sensors),
+        "lead_s": float(lead_s),
+        "leash": float(leash),
+    }
     have = {**{k: cfg.get(k) for k in want}, **dict(zip(("lead_s", "leash"), _setting(prev)))}
     if have != want:
         diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
@@ -343,9 +425,19 @@ def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 continue
             d = np.array([b - a for a, b in pairs])
             sensor, policy = key.split("/", 1)
-            rows.append({"sensor": sensor, "policy": policy, "lead_s": lead, "leash": leash, "tests": len(pairs),
-                         "mean_change": float(d.mean()), "ci": bootstrap_mean_ci(d),
-                         "better": int((d < 0).sum()), "worse": int((d > 0).sum())})
+            rows.append(
+                {
+                    "sensor": sensor,
+                    "policy": policy,
+                    "lead_s": lead,
+                    "leash": leash,
+                    "tests": len(pairs),
+                    "mean_change": float(d.mean()),
+                    "ci": bootstrap_mean_ci(d),
+                    "better": int((d < 0).sum()),
+                    "worse": int((d > 0).sum()),
+                }
+            )
     return rows
 
 
@@ -353,19 +445,26 @@ def _lead_effect_lines(results: Sequence[dict[str, Any]]) -> list[str]:
     rows = lead_effect(results)
     if not rows:
         return []
-    lines = ["", "Effect of the lead and the leash, paired by operator seed (MSE vs operator with minus without, "
-                 "rad^2; 95 % CI by bootstrap; an interval that excludes 0 is a change the tests resolve):", "",
-             "| sensor | policy | lead (s) | leash (rad) | tests | mean change | 95 % CI | seeds better / worse |",
-             "|---|---|---:|---:|---:|---:|---|---|"]
+    lines = [
+        "",
+        "Effect of the lead and the leash, paired by operator seed (MSE vs operator with minus without, "
+        "rad^2; 95 % CI by bootstrap; an interval that excludes 0 is a change the tests resolve):",
+        "",
+        "| sensor | policy | lead (s) | leash (rad) | tests | mean change | 95 % CI | seeds better / worse |",
+        "|---|---|---:|---:|---:|---:|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['sensor']} | {r['policy']} | {r['lead_s']:g} | {r['leash']:g} | {r['tests']} | "
-                     f"{r['mean_change']:+.4f} | {r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | "
-                     f"{r['better']} / {r['worse']} |")
+        lines.append(
+            f"| {r['sensor']} | {r['policy']} | {r['lead_s']:g} | {r['leash']:g} | {r['tests']} | "
+            f"{r['mean_change']:+.4f} | {r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | "
+            f"{r['better']} / {r['worse']} |"
+        )
     return lines
 
 
-def write_table_iv_markdown(out: str | os.PathLike[str] = TABLE_IV_MD,
-                            paths: Sequence[str | os.PathLike[str]] | None = None) -> Path:
+def write_table_iv_markdown(
+    out: str | os.PathLike[str] = TABLE_IV_MD, paths: Sequence[str | os.PathLike[str]] | None = None
+) -> Path:
     """Render every Table IV JSON (default: ``table4_telemanipulation*.json`` in ``data/results``, no lead first)
     into one Markdown file, atomically; returns its path."""
     if paths is None:

@@ -109,8 +109,13 @@ class StandInOperator:
         lo, hi = (float(x) for x in angle_range)
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"angle_range must be finite with low < high, got {angle_range!r}")
-        for name, v in (("start", start), ("reaction_s", reaction_s), ("max_speed", max_speed),
-                        ("tremor_rad", tremor_rad), ("sway_rad", sway_rad)):
+        for name, v in (
+            ("start", start),
+            ("reaction_s", reaction_s),
+            ("max_speed", max_speed),
+            ("tremor_rad", tremor_rad),
+            ("sway_rad", sway_rad),
+        ):
             if not math.isfinite(float(v)):
                 raise ValueError(f"{name} must be finite, got {v!r}")
         if max_speed <= 0 or reaction_s < 0:
@@ -258,6 +263,13 @@ class StandInOperator:
 
     def describe(self) -> dict[str, Any]:
         """Parameters as a dict (for logs)."""
-        return {"seed": self.seed, "start": self.start, "angle_range": list(self.angle_range),
-                "reaction_s": self.reaction_s, "move_time": list(self.move_time), "max_speed": self.max_speed,
-                "tremor_rad": self.tremor_rad, "sway_rad": self.sway_rad}
+        return {
+            "seed": self.seed,
+            "start": self.start,
+            "angle_range": list(self.angle_range),
+            "reaction_s": self.reaction_s,
+            "move_time": list(self.move_time),
+            "max_speed": self.max_speed,
+            "tremor_rad": self.tremor_rad,
+            "sway_rad": self.sway_rad,
+        }

@@ -44,8 +44,22 @@ from efold_lib.teleop.sources import finite_number as _num
 
 __all__ = ["CSV_COLUMNS", "RunLog", "load_run_log"]
 
-CSV_COLUMNS: tuple[str, ...] = ("run", "kind", "step", "t", "source", "raw", "goal", "angle", "true_angle",
-                                "saturation", "hold", "estop", "compute_ms", "events")
+CSV_COLUMNS: tuple[str, ...] = (
+    "run",
+    "kind",
+    "step",
+    "t",
+    "source",
+    "raw",
+    "goal",
+    "angle",
+    "true_angle",
+    "saturation",
+    "hold",
+    "estop",
+    "compute_ms",
+    "events",
+)
 _NUMERIC = ("step", "t", "goal", "angle", "true_angle", "saturation", "hold", "estop", "compute_ms")
 
 
@@ -133,16 +147,38 @@ class RunLog:
     ) -> None:
         """Append one control step."""
         ev = [str(e) for e in events]
-        row = {"step": int(step), "t": _num(t), "source": str(source), "raw": _raw_field(raw), "goal": _num(goal),
-               "angle": _num(angle), "true_angle": _num(true_angle), "saturation": _num(saturation),
-               "hold": int(bool(hold)), "estop": int(bool(estop)), "compute_ms": _num(compute_ms), "events": ev}
+        row = {
+            "step": int(step),
+            "t": _num(t),
+            "source": str(source),
+            "raw": _raw_field(raw),
+            "goal": _num(goal),
+            "angle": _num(angle),
+            "true_angle": _num(true_angle),
+            "saturation": _num(saturation),
+            "hold": int(bool(hold)),
+            "estop": int(bool(estop)),
+            "compute_ms": _num(compute_ms),
+            "events": ev,
+        }
         self._write("step", row, urgent=bool(ev))
 
     def write_event(self, t: float | None, events: Iterable[str], source: str = "") -> None:
         """Append events that happened outside a control step (flushed at once)."""
-        row = {"step": None, "t": _num(t), "source": source, "raw": None, "goal": None, "angle": None,
-               "true_angle": None, "saturation": None, "hold": None, "estop": None, "compute_ms": None,
-               "events": [str(e) for e in events]}
+        row = {
+            "step": None,
+            "t": _num(t),
+            "source": source,
+            "raw": None,
+            "goal": None,
+            "angle": None,
+            "true_angle": None,
+            "saturation": None,
+            "hold": None,
+            "estop": None,
+            "compute_ms": None,
+            "events": [str(e) for e in events],
+        }
         self._write("event", row, urgent=True)
 
     def _write(self, kind: str, row: dict[str, Any], urgent: bool) -> None:
@@ -199,7 +235,7 @@ class RunLog:
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
             self.close()
-        except Exception:
+        except Exception:  # noqa: BLE001 - a log that cannot be written must not stop the loop
             pass
 
 
@@ -243,8 +279,13 @@ def _read_rows(path: Path) -> tuple[list[dict[str, Any]], dict[str, dict[str, An
             if len(rec) != len(CSV_COLUMNS):
                 continue  # torn line
             row = dict(zip(CSV_COLUMNS, rec))
-            out: dict[str, Any] = {"run": row["run"], "type": row["kind"], "source": row["source"], "raw": row["raw"],
-                                   "events": [e for e in row["events"].split(";") if e]}
+            out: dict[str, Any] = {
+                "run": row["run"],
+                "type": row["kind"],
+                "source": row["source"],
+                "raw": row["raw"],
+                "events": [e for e in row["events"].split(";") if e],
+            }
             for c in _NUMERIC:
                 out[c] = float(row[c]) if row[c] not in ("",) else None
             rows.append(out)
@@ -298,9 +339,15 @@ def load_run_log(path: str | os.PathLike[str], run: str | int | None = -1) -> di
         return np.array([np.nan if _num(r.get(name)) is None else float(r[name]) for r in steps], dtype=np.float64)
 
     raw_text = ["" if r.get("raw") is None else str(r.get("raw")) for r in steps]
-    raw = np.array([_num(r.get("raw")) if _num(r.get("raw")) is not None else
-                    (float(r["raw"]) if isinstance(r.get("raw"), str) and _looks_numeric(r["raw"]) else np.nan)
-                    for r in steps], dtype=np.float64)
+    raw = np.array(
+        [
+            _num(r.get("raw"))
+            if _num(r.get("raw")) is not None
+            else (float(r["raw"]) if isinstance(r.get("raw"), str) and _looks_numeric(r["raw"]) else np.nan)
+            for r in steps
+        ],
+        dtype=np.float64,
+    )
     events = [(r.get("t"), e) for r in sel for e in (r.get("events") or [])]
     return {
         "run": [r["run"] for r in steps],

@@ -98,8 +98,11 @@ class SafetyConfig:
     """Goal leash: the goal sent is at most this far from the block's angle (rad; 0: off)."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.lead_window, bool) or not isinstance(self.lead_window, numbers.Integral) \
-                or self.lead_window < 2:
+        if (
+            isinstance(self.lead_window, bool)
+            or not isinstance(self.lead_window, numbers.Integral)
+            or self.lead_window < 2
+        ):
             raise ValueError(f"SafetyConfig.lead_window must be an integer >= 2, got {self.lead_window!r}")
         for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead", "leash"):
             v = getattr(self, name)
@@ -323,8 +326,9 @@ class SafetyLayer:
             delta = math.copysign(cfg.max_step, delta)
             self.limited_steps += 1
         self.goal += delta
-        return SafetyOutput(self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev,
-                            lead, leashed)
+        return SafetyOutput(
+            self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev, lead, leashed
+        )
 
     def _velocity(self) -> float:
         """Least-squares slope (rad/s) of the recent fresh commands (at least two)."""
@@ -337,9 +341,16 @@ class SafetyLayer:
     def summary(self) -> dict[str, Any]:
         """Counters as a dict: ``rejected``, ``hold_events``, ``switches``, ``limited_steps``, ``leashed_steps``,
         ``estops``, ``hold``, ``estopped``."""
-        return {"rejected": self.rejected, "hold_events": self.hold_events, "switches": self.switches,
-                "limited_steps": self.limited_steps, "leashed_steps": self.leashed_steps, "estops": self.estops,
-                "hold": self.hold, "estopped": self.estopped}
+        return {
+            "rejected": self.rejected,
+            "hold_events": self.hold_events,
+            "switches": self.switches,
+            "limited_steps": self.limited_steps,
+            "leashed_steps": self.leashed_steps,
+            "estops": self.estops,
+            "hold": self.hold,
+            "estopped": self.estopped,
+        }
 
 
 def _wrap(x: float) -> float:

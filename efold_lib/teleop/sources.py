@@ -168,8 +168,15 @@ class SensorSource:
         true = true_angle_of(self.operator, t)
         r = self.sensor.read(true, float(t))
         fresh = bool(r.valid) and r.extra.get("new", True) is not False
-        return Command(r.angle, fresh, bool(r.stale), float(t), self.name, finite_number(true),
-                       {"reading": r, "reason": r.extra.get("reason")})
+        return Command(
+            r.angle,
+            fresh,
+            bool(r.stale),
+            float(t),
+            self.name,
+            finite_number(true),
+            {"reading": r, "reason": r.extra.get("reason")},
+        )
 
     def reset(self) -> None:
         if hasattr(self.operator, "reset"):
@@ -191,8 +198,15 @@ class DeviceSource:
     def read(self, t: float) -> Command:
         r = self.sensor.read(None, None)
         fresh = bool(r.valid) and r.extra.get("new", True) is not False
-        return Command(r.angle, fresh, bool(r.stale), float(t), self.name, None,
-                       {"reading": r, "reason": r.extra.get("reason"), "device_t": r.timestamp})
+        return Command(
+            r.angle,
+            fresh,
+            bool(r.stale),
+            float(t),
+            self.name,
+            None,
+            {"reading": r, "reason": r.extra.get("reason"), "device_t": r.timestamp},
+        )
 
     def reset(self) -> None:
         self.sensor.reset()

@@ -55,18 +55,34 @@ from efold_lib.teleop.sources import (
     make_imu_sensor,
 )
 
-__all__ = ["SLIDER_HELP", "SOURCE_LABELS", "AppStateError", "StripChart", "TeleopApp", "browser_camera_available",
-           "close_all_apps", "encode_image", "status_text", "webcam_available"]
+__all__ = [
+    "SLIDER_HELP",
+    "SOURCE_LABELS",
+    "AppStateError",
+    "StripChart",
+    "TeleopApp",
+    "browser_camera_available",
+    "close_all_apps",
+    "encode_image",
+    "status_text",
+    "webcam_available",
+]
 
-SOURCE_LABELS: dict[str, str] = {"slider": "slider (direct)", "imu": "simulated IMU", "camera": "simulated camera",
-                                 "browser-camera": "browser webcam + printed marker",
-                                 "webcam": "kernel webcam + printed marker"}
+SOURCE_LABELS: dict[str, str] = {
+    "slider": "slider (direct)",
+    "imu": "simulated IMU",
+    "camera": "simulated camera",
+    "browser-camera": "browser webcam + printed marker",
+    "webcam": "kernel webcam + printed marker",
+}
 
 #: The operator slider: width of the widget and the step of one arrow-key press (rad).
 SLIDER_WIDTH_PX = 760
 SLIDER_STEP = 0.01
-SLIDER_HELP = ("Fine control: click the slider's handle, then each ← / → key press moves it by 0.01 rad "
-               "(hold the key to keep going); or click the number on its right and type an angle.")
+SLIDER_HELP = (
+    "Fine control: click the slider's handle, then each ← / → key press moves it by 0.01 rad "
+    "(hold the key to keep going); or click the number on its right and type an angle."
+)
 
 _LIVE_APPS: weakref.WeakSet[Any] = weakref.WeakSet()
 
@@ -163,8 +179,11 @@ class TeleopApp:
         else:
             self.policy_name = str(getattr(policy, "name", None) or type(policy).__name__)
         if sources is None:
-            sources = ("slider", "imu", "camera") + (("browser-camera",) if browser_camera_available() else ()) \
+            sources = (
+                ("slider", "imu", "camera")
+                + (("browser-camera",) if browser_camera_available() else ())
                 + (("webcam",) if webcam_available() else ())
+            )
         unknown = [k for k in sources if k not in SOURCE_LABELS]
         if not sources or unknown:
             raise ValueError(f"unknown source kind(s) {unknown or sources!r}; use {', '.join(SOURCE_LABELS)}")
@@ -177,13 +196,24 @@ class TeleopApp:
         self.chart = StripChart(chart_seconds)
         self.state = AppState()
 
-        self.slider = W.FloatSlider(value=0.0, min=-math.pi, max=math.pi, step=SLIDER_STEP,
-                                    description="operator (rad)", continuous_update=True, readout_format=".2f",
-                                    layout=W.Layout(width=f"{SLIDER_WIDTH_PX}px"),
-                                    style={"description_width": "100px"})
+        self.slider = W.FloatSlider(
+            value=0.0,
+            min=-math.pi,
+            max=math.pi,
+            step=SLIDER_STEP,
+            description="operator (rad)",
+            continuous_update=True,
+            readout_format=".2f",
+            layout=W.Layout(width=f"{SLIDER_WIDTH_PX}px"),
+            style={"description_width": "100px"},
+        )
         self.slider_help = W.HTML(f"<small>{SLIDER_HELP}</small>")
-        self.dropdown = W.Dropdown(options=[(SOURCE_LABELS[k], k) for k in self.kinds], value=self.kinds[0],
-                                   description="source", style={"description_width": "100px"})
+        self.dropdown = W.Dropdown(
+            options=[(SOURCE_LABELS[k], k) for k in self.kinds],
+            value=self.kinds[0],
+            description="source",
+            style={"description_width": "100px"},
+        )
         self.start_button = W.Button(description="Start", button_style="success", icon="play")
         self.stop_button = W.Button(description="Stop", icon="pause")
         self.estop_button = W.Button(description="E-stop", button_style="danger", icon="stop")
@@ -193,23 +223,45 @@ class TeleopApp:
         self.chart_image = W.Image(format="png", width=self.chart.width, height=self.chart.height)
         self.legend = W.HTML()
         self.status = W.HTML()
-        self.actions: dict[str, Any] = {"start": self.start, "stop": self.stop, "estop": self.estop,
-                                        "reset": self.reset, "close": self.close}
+        self.actions: dict[str, Any] = {
+            "start": self.start,
+            "stop": self.stop,
+            "estop": self.estop,
+            "reset": self.reset,
+            "close": self.close,
+        }
         """What each button calls (an app that embeds this one, such as Pong, puts its own start, reset and close
         here)."""
-        for name, button in (("start", self.start_button), ("stop", self.stop_button), ("estop", self.estop_button),
-                             ("reset", self.reset_button), ("close", self.close_button)):
+        for name, button in (
+            ("start", self.start_button),
+            ("stop", self.stop_button),
+            ("estop", self.estop_button),
+            ("reset", self.reset_button),
+            ("close", self.close_button),
+        ):
             button.on_click(lambda _, name=name: self._safe(self.actions[name]))
         self.dropdown.observe(self._on_source, names="value")
         lead0 = safety.config.lead_s if safety is not None else 0.0
-        self.lead_slider = W.FloatSlider(value=min(max(lead0, 0.0), 0.4), min=0.0, max=0.4, step=0.02,
-                                         description="lead (s)", readout_format=".2f",
-                                         style={"description_width": "100px"})
+        self.lead_slider = W.FloatSlider(
+            value=min(max(lead0, 0.0), 0.4),
+            min=0.0,
+            max=0.4,
+            step=0.02,
+            description="lead (s)",
+            readout_format=".2f",
+            style={"description_width": "100px"},
+        )
         self.lead_slider.observe(self._on_lead, names="value")
         leash0 = safety.config.leash if safety is not None else 0.0
-        self.leash_slider = W.FloatSlider(value=min(max(leash0, 0.0), 3.0), min=0.0, max=3.0, step=0.1,
-                                          description="leash (rad)", readout_format=".1f",
-                                          style={"description_width": "100px"})
+        self.leash_slider = W.FloatSlider(
+            value=min(max(leash0, 0.0), 3.0),
+            min=0.0,
+            max=3.0,
+            step=0.1,
+            description="leash (rad)",
+            readout_format=".1f",
+            style={"description_width": "100px"},
+        )
         self.leash_slider.observe(self._on_leash, names="value")
         self.browser_camera: Any = None
         if "browser-camera" in self.kinds:
@@ -219,20 +271,27 @@ class TeleopApp:
 
             self.browser_camera = BrowserCamera()
             self.browser_camera.observe(lambda _: self._update_status(), names="status")
-        for widget, css in ((self.slider, "efold-operator"), (self.dropdown, "efold-source"),
-                            (self.image, "efold-view"), (self.chart_image, "efold-chart"),
-                            (self.status, "efold-status")):
+        for widget, css in (
+            (self.slider, "efold-operator"),
+            (self.dropdown, "efold-source"),
+            (self.image, "efold-view"),
+            (self.chart_image, "efold-chart"),
+            (self.status, "efold-status"),
+        ):
             widget.add_class(css)  # stable handles for the browser test and for styling
-        self.buttons = W.HBox([self.start_button, self.stop_button, self.estop_button, self.reset_button,
-                               self.close_button])
+        self.buttons = W.HBox(
+            [self.start_button, self.stop_button, self.estop_button, self.reset_button, self.close_button]
+        )
         side = [self.chart_image, self.legend] + ([self.browser_camera] if self.browser_camera is not None else [])
-        self.widget = W.VBox([
-            W.VBox([self.slider, self.slider_help]),
-            W.HBox([self.dropdown, self.lead_slider, self.leash_slider]),
-            self.buttons,
-            W.HBox([self.image, W.VBox(side)]),
-            self.status,
-        ])
+        self.widget = W.VBox(
+            [
+                W.VBox([self.slider, self.slider_help]),
+                W.HBox([self.dropdown, self.lead_slider, self.leash_slider]),
+                self.buttons,
+                W.HBox([self.image, W.VBox(side)]),
+                self.status,
+            ]
+        )
 
         self._sources: dict[str, Any] = {}
         source = self._make_source(self.kinds[0])
@@ -277,7 +336,7 @@ class TeleopApp:
         """Run a button's action; an error goes to the status line, not into the widget's log."""
         try:
             action()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure of a source is shown in the status line
             self._update_status(error=str(exc))
 
     # ------------------------------------------------------------------ sources
@@ -304,7 +363,7 @@ class TeleopApp:
     def _on_source(self, change: dict[str, Any]) -> None:
         try:
             self.switch_source(change["new"])
-        except Exception as exc:  # a webcam that vanished: say so, keep the old source
+        except Exception as exc:  # noqa: BLE001 - a webcam that vanished: say so, keep the old source
             self._update_status(error=f"cannot switch to {change['new']}: {exc}")
 
     def switch_source(self, kind: str) -> None:
@@ -492,7 +551,7 @@ class TeleopApp:
         env = self.loop.env
         try:
             frame = env.render(camera=self.camera, width=self.size, height=self.size, antialias=not self.fast_render)
-        except Exception as exc:  # no OpenGL context: run without the live view
+        except Exception as exc:  # noqa: BLE001 - no OpenGL context: run without the live view
             self.render_error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             return
         self.image.value = encode_image(frame, "jpeg")
@@ -535,16 +594,31 @@ class TeleopApp:
         s = loop.safety
         state = self.state.state
         stepped = loop.k > 0  # the loop has stepped since Reset: the reading and HOLD mean something
-        label = {"idle": "idle (press Start)", "running": "running", "stopped": "stopped (Start continues)",
-                 "estopped": "E-STOP latched (press Reset)", "ended": "ended (press Reset)",
-                 "closed": "closed"}[state]
+        label = {
+            "idle": "idle (press Start)",
+            "running": "running",
+            "stopped": "stopped (Start continues)",
+            "estopped": "E-STOP latched (press Reset)",
+            "ended": "ended (press Reset)",
+            "closed": "closed",
+        }[state]
         colour = {"estopped": "#b00", "ended": "#b00", "running": "#080"}.get(state, "#444")
-        parts = [f"<b style='color:{colour}'>{label}</b>", f"source <b>{getattr(loop.source, 'name', '?')}</b>",
-                 f"block {loop.block_angle:+.3f} rad", f"goal {s.goal:+.3f} rad" if stepped else "goal -"]
+        parts = [
+            f"<b style='color:{colour}'>{label}</b>",
+            f"source <b>{getattr(loop.source, 'name', '?')}</b>",
+            f"block {loop.block_angle:+.3f} rad",
+            f"goal {s.goal:+.3f} rad" if stepped else "goal -",
+        ]
         if stepped and self._last_reading:
             fresh, stale = self._last_reading
-            parts.append("reading " + ("<span style='color:#080'>valid</span>" if fresh else
-                                       ("<span style='color:#b00'>stale</span>" if stale else "held")))
+            parts.append(
+                "reading "
+                + (
+                    "<span style='color:#080'>valid</span>"
+                    if fresh
+                    else ("<span style='color:#b00'>stale</span>" if stale else "held")
+                )
+            )
             if s.hold:
                 parts.append("<b style='color:#b60'>HOLD</b>")
         cam = self.browser_camera
@@ -555,9 +629,11 @@ class TeleopApp:
             parts.append(f"<b style='color:#b00'>{self.state.reason}</b>")
         if loop.records:
             m = loop.timing()
-            parts.append(f"t {m['seconds']:.1f} s | compute p50 {m['p50']:.1f} / p99 {m['p99']:.1f} ms,"
-                         f" overruns {m['overruns']}, late {loop.late_steps} | holds {s.hold_events},"
-                         f" rejected {s.rejected}")
+            parts.append(
+                f"t {m['seconds']:.1f} s | compute p50 {m['p50']:.1f} / p99 {m['p99']:.1f} ms,"
+                f" overruns {m['overruns']}, late {loop.late_steps} | holds {s.hold_events},"
+                f" rejected {s.rejected}"
+            )
         if self.render_error:
             parts.append(f"no live view ({self.render_error})")
         elif state == "running" and self._steps_since_start > 0:

@@ -20,8 +20,7 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     """The training environment: EfoldBlockEnv + curriculum, in a normalising VecEnv."""
 
     def thunk() -> gymnasium.Env:
-        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False,
-                       **reward_kwargs(cfg))
+        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False, **reward_kwargs(cfg))
         return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction)
 
     if cfg.n_envs > 1:
@@ -31,8 +30,13 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     else:
         venv = DummyVecEnv([thunk])
     venv.seed(cfg.seed)
-    kw: dict[str, Any] = dict(norm_obs=True, norm_reward=False, clip_obs=cfg.clip_norm, gamma=cfg.gamma,
-                              norm_obs_keys=["observation", "desired_goal"])
+    kw: dict[str, Any] = dict(
+        norm_obs=True,
+        norm_reward=False,
+        clip_obs=cfg.clip_norm,
+        gamma=cfg.gamma,
+        norm_obs_keys=["observation", "desired_goal"],
+    )
     if cfg.goal_stats == "her":
         return HerGoalNormalize(venv, achieved_weight=cfg.her_k, **kw)
     return VecNormalize(venv, **kw)
@@ -41,8 +45,12 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
     """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``,
     ``sparse_threshold``)."""
-    return {"dense_scale": float(cfg.dense_scale), "dense_bonus": float(cfg.dense_bonus),
-            "drop_fails": bool(cfg.drop_fails), "sparse_threshold": float(cfg.sparse_threshold)}
+    return {
+        "dense_scale": float(cfg.dense_scale),
+        "dense_bonus": float(cfg.dense_bonus),
+        "drop_fails": bool(cfg.drop_fails),
+        "sparse_threshold": float(cfg.sparse_threshold),
+    }
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
@@ -66,8 +74,11 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         gamma=cfg.gamma,
         # one cycle = episodes_per_cycle episodes; with several envs SB3 counts vector steps (episodes have a fixed
         # length, so the envs finish theirs together)
-        train_freq=((cfg.episodes_per_cycle, "episode") if cfg.n_envs == 1
-                    else (cfg.episode_steps * cfg.episodes_per_cycle // cfg.n_envs, "step")),
+        train_freq=(
+            (cfg.episodes_per_cycle, "episode")
+            if cfg.n_envs == 1
+            else (cfg.episode_steps * cfg.episodes_per_cycle // cfg.n_envs, "step")
+        ),
         gradient_steps=cfg.gradient_steps_per_cycle,
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
@@ -101,7 +112,8 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
 
 
 def export_policy(model: Any, venv: VecNormalize, cfg: TrainConfig) -> Any:
-    """The model's deterministic actor as an :class:`efold_lib.policies.NormalizedMLPPolicy` (no SB3 needed to run it)."""
+    """The model's deterministic actor as an :class:`efold_lib.policies.NormalizedMLPPolicy`
+    (no SB3 needed to run it)."""
     from efold_lib.policies import MLPActor, NormalizedMLPPolicy
 
     actor = model.actor
@@ -117,6 +129,13 @@ def export_policy(model: Any, venv: VecNormalize, cfg: TrainConfig) -> Any:
     rms_o, rms_g = venv.obs_rms["observation"], venv.obs_rms["desired_goal"]
     eps = venv.epsilon
     return NormalizedMLPPolicy(
-        net, o_mean=rms_o.mean, o_std=np.sqrt(rms_o.var + eps), g_mean=rms_g.mean, g_std=np.sqrt(rms_g.var + eps),
-        clip_obs=cfg.clip_obs, clip_range=cfg.clip_norm, backend="numpy", name=f"{cfg.algo}-{cfg.reward}-seed{cfg.seed}",
+        net,
+        o_mean=rms_o.mean,
+        o_std=np.sqrt(rms_o.var + eps),
+        g_mean=rms_g.mean,
+        g_std=np.sqrt(rms_g.var + eps),
+        clip_obs=cfg.clip_obs,
+        clip_range=cfg.clip_norm,
+        backend="numpy",
+        name=f"{cfg.algo}-{cfg.reward}-seed{cfg.seed}",
     )

@@ -67,7 +67,7 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     path = Path(path)
     try:
         payload = th.load(path, weights_only=True, map_location="cpu")
-    except Exception as exc:  # truncated, foreign, or a pickle that wants to run code
+    except Exception as exc:  # noqa: BLE001 - truncated, foreign, or a pickle that wants to run code
         first = str(exc).splitlines()[0] if str(exc) else ""
         raise CheckpointError(f"{path}: cannot be loaded weights-only ({type(exc).__name__}: {first[:200]})") from None
     if not isinstance(payload, dict) or payload.get("format") != "efold-checkpoint-1":
@@ -76,8 +76,10 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     if want is not None:
         got = payload_digest(payload)
         if got != want:
-            raise CheckpointError(f"{path}: SHA-256 mismatch (recorded {want[:16]}..., content {got[:16]}...): "
-                                  "the file was modified or corrupted")
+            raise CheckpointError(
+                f"{path}: SHA-256 mismatch (recorded {want[:16]}..., content {got[:16]}...): "
+                "the file was modified or corrupted"
+            )
     else:
         payload["sha256"] = None
     payload["path"] = str(path)
@@ -100,10 +102,7 @@ def save_checkpoint(run_dir: Path, model: Any, venv: VecNormalize, cfg: TrainCon
         "config": json.dumps(cfg.to_json()),
         "state": json.dumps(state),
         "policy": model.policy.state_dict(),
-        "optimizers": {
-            name: opt.state_dict()
-            for name, opt in _optimizers(model).items()
-        },
+        "optimizers": {name: opt.state_dict() for name, opt in _optimizers(model).items()},
         "vecnorm": {
             key: {"mean": th.as_tensor(rms.mean), "var": th.as_tensor(rms.var), "count": float(rms.count)}
             for key, rms in venv.obs_rms.items()
@@ -192,8 +191,10 @@ def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
         with np.load(path, allow_pickle=False) as z:
             meta = [int(x) for x in z["meta"]]
             if meta[:3] != [int(env_steps), buf.buffer_size, buf.n_envs]:
-                print(f"warning: {path} is from step {meta[0]} (buffer {meta[1]} x {meta[2]}), the checkpoint from "
-                      f"step {env_steps}: not used, starting with an empty buffer")
+                print(
+                    f"warning: {path} is from step {meta[0]} (buffer {meta[1]} x {meta[2]}), the checkpoint from "
+                    f"step {env_steps}: not used, starting with an empty buffer"
+                )
                 return 0
             pos, full = meta[3], bool(meta[4])
             n = buf.buffer_size if full else pos
@@ -227,8 +228,9 @@ def rescore_replay_buffer(model: Any) -> int:
         return 0
     ag = buf.next_observations["achieved_goal"][:n]
     dg = buf.observations["desired_goal"][:n]
-    new = np.asarray(model.get_env().env_method("compute_reward", ag, dg, None, indices=[0])[0],
-                     dtype=buf.rewards.dtype).reshape(buf.rewards[:n].shape)
+    new = np.asarray(
+        model.get_env().env_method("compute_reward", ag, dg, None, indices=[0])[0], dtype=buf.rewards.dtype
+    ).reshape(buf.rewards[:n].shape)
     changed = int(np.count_nonzero(new != buf.rewards[:n]))
     buf.rewards[:n] = new
     return changed

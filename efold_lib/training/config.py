@@ -192,8 +192,15 @@ class TrainConfig:
             raise ValueError(f"reward must be dense or sparse, got {self.reward!r}")
         if self.algo not in ALGO_NAMES:
             raise ValueError(f"algo must be one of {sorted(ALGO_NAMES)}, got {self.algo!r}")
-        for name in ("epochs", "cycles_per_epoch", "episodes_per_cycle", "episode_steps", "batch_size", "eval_every",
-                     "n_envs"):
+        for name in (
+            "epochs",
+            "cycles_per_epoch",
+            "episodes_per_cycle",
+            "episode_steps",
+            "batch_size",
+            "eval_every",
+            "n_envs",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.target_clip not in TARGET_CLIPS:
@@ -202,18 +209,28 @@ class TrainConfig:
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
         if not (isinstance(self.human_fraction, (int, float)) and 0.0 <= float(self.human_fraction) <= 1.0):
             raise ValueError(f"human_fraction must be a number in [0, 1], got {self.human_fraction!r}")
-        if not (isinstance(self.human_max_speed, (int, float)) and not isinstance(self.human_max_speed, bool)
-                and math.isfinite(self.human_max_speed) and 0.0 < float(self.human_max_speed) <= 20.0):
+        if not (
+            isinstance(self.human_max_speed, (int, float))
+            and not isinstance(self.human_max_speed, bool)
+            and math.isfinite(self.human_max_speed)
+            and 0.0 < float(self.human_max_speed) <= 20.0
+        ):
             raise ValueError(f"human_max_speed must be a number in (0, 20] rad/s, got {self.human_max_speed!r}")
         if not isinstance(self.drop_fails, bool):
             raise ValueError(f"drop_fails must be True or False, got {self.drop_fails!r}")
         if self.goal_stats not in GOAL_STATS:
             raise ValueError(f"goal_stats must be one of {', '.join(GOAL_STATS)}, got {self.goal_stats!r}")
         if not (math.isfinite(self.dense_scale) and self.dense_scale > 0 and math.isfinite(self.dense_bonus)):
-            raise ValueError(f"dense_scale must be finite and > 0 and dense_bonus finite, got {self.dense_scale!r}, "
-                             f"{self.dense_bonus!r}")
-        if not (isinstance(self.action_l2, (int, float)) and not isinstance(self.action_l2, bool)
-                and math.isfinite(self.action_l2) and self.action_l2 >= 0):
+            raise ValueError(
+                f"dense_scale must be finite and > 0 and dense_bonus finite, got {self.dense_scale!r}, "
+                f"{self.dense_bonus!r}"
+            )
+        if not (
+            isinstance(self.action_l2, (int, float))
+            and not isinstance(self.action_l2, bool)
+            and math.isfinite(self.action_l2)
+            and self.action_l2 >= 0
+        ):
             raise ValueError(f"action_l2 must be a finite number >= 0, got {self.action_l2!r}")
         for name in ("learning_rate", "gamma", "polyak"):
             v = getattr(self, name)
@@ -225,8 +242,10 @@ class TrainConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.recipe, str) or not re.fullmatch(r"[a-z0-9][a-z0-9._-]*|", self.recipe):
-            raise ValueError(f"recipe must be a lower-case name of letters, digits, '.', '_' or '-', got "
-                             f"{self.recipe!r}")
+            raise ValueError(
+                f"recipe must be a lower-case name of letters, digits, '.', '_' or '-', got {self.recipe!r}"
+            )
         if self.episodes_per_cycle % self.n_envs:
-            raise ValueError(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs "
-                             f"({self.n_envs})")
+            raise ValueError(
+                f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs ({self.n_envs})"
+            )

@@ -41,8 +41,14 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
     upstream's held goal otherwise.
     """
 
-    def __init__(self, env: EfoldBlockEnv, human_goals: bool = True, max_speed: float = 2.0, clip_obs: float = 200.0,
-                 human_fraction: float = 1.0):
+    def __init__(
+        self,
+        env: EfoldBlockEnv,
+        human_goals: bool = True,
+        max_speed: float = 2.0,
+        clip_obs: float = 200.0,
+        human_fraction: float = 1.0,
+    ):
         super().__init__(env)
         self.human_goals = human_goals
         self.human_fraction = float(human_fraction)
@@ -91,8 +97,14 @@ class EfoldDDPG(DDPG):
       torch overhead, which cost about as much as the physics step (see ``python -m efold_lib bench``).
     """
 
-    def __init__(self, *args: Any, random_eps: float = 0.3, action_l2: float = 1.0,
-                 q_clip: tuple[float, float] = (-math.inf, math.inf), **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        random_eps: float = 0.3,
+        action_l2: float = 1.0,
+        q_clip: tuple[float, float] = (-math.inf, math.inf),
+        **kwargs: Any,
+    ) -> None:
         self.random_eps = float(random_eps)
         self.action_l2 = float(action_l2)
         self.q_clip = (float(q_clip[0]), float(q_clip[1]))
@@ -109,8 +121,13 @@ class EfoldDDPG(DDPG):
         layers: list[tuple[str, Any, Any]] = []
         for m in self.actor.mu:
             if isinstance(m, th.nn.Linear):
-                layers.append(("linear", m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
-                               m.bias.detach().cpu().numpy().astype(np.float32).copy()))
+                layers.append(
+                    (
+                        "linear",
+                        m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
+                        m.bias.detach().cpu().numpy().astype(np.float32).copy(),
+                    )
+                )
             elif isinstance(m, th.nn.ReLU):
                 layers.append(("relu", None, None))
             elif isinstance(m, th.nn.Tanh):
@@ -180,7 +197,10 @@ class EfoldDDPG(DDPG):
         if gradient_steps > 0:
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-            self.last_losses = {"actor_loss": float(np.mean(actor_losses)), "critic_loss": float(np.mean(critic_losses))}
+            self.last_losses = {
+                "actor_loss": float(np.mean(actor_losses)),
+                "critic_loss": float(np.mean(critic_losses)),
+            }
             self.logger.record("train/actor_loss", self.last_losses["actor_loss"])
             self.logger.record("train/critic_loss", self.last_losses["critic_loss"])
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -193,7 +213,6 @@ def _tqc_class() -> type:
 
 
 ALGOS = {"ddpg": lambda: EfoldDDPG, "sac": lambda: SAC, "tqc": _tqc_class}
-
 
 
 class HerGoalNormalize(VecNormalize):

@@ -74,8 +74,13 @@ def _write_progress(path: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minutes: float | None = None,
-          keep_buffer_at_end: bool = False) -> RunResult:
+def train(  # noqa: C901 - one loop: stages, epochs, validation and its two paths, checkpoints
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    progress: bool = True,
+    max_minutes: float | None = None,
+    keep_buffer_at_end: bool = False,
+) -> RunResult:
     """Train (or resume) one run in ``out_dir``; see the module docstring.
 
     ``max_minutes`` stops cleanly after the epoch that crosses that wall-clock budget (for staged runs); so does a
@@ -89,40 +94,59 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
     venv = make_vec_env(cfg)
     model = build_model(cfg, venv)
     payload = load_checkpoint(run_dir)
-    state: dict[str, Any] = {"epoch": 0, "env_steps": 0, "gradient_steps": 0, "wall_clock_s": 0.0, "stages": 0,
-                             "best_success_01": -1.0, "buffer_losses": 0}
+    state: dict[str, Any] = {
+        "epoch": 0,
+        "env_steps": 0,
+        "gradient_steps": 0,
+        "wall_clock_s": 0.0,
+        "stages": 0,
+        "best_success_01": -1.0,
+        "buffer_losses": 0,
+    }
     if payload is not None:
         saved_cfg = TrainConfig.from_json(json.loads(payload["config"]))
         if (saved_cfg.reward, saved_cfg.algo, saved_cfg.seed) != (cfg.reward, cfg.algo, cfg.seed):
             raise ValueError(f"{run_dir} holds a run of {saved_cfg.reward}/{saved_cfg.algo}/seed {saved_cfg.seed}")
         now = cfg.to_json()
-        changed = {k: (v, now[k]) for k, v in saved_cfg.to_json().items()
-                   if k not in ("epochs", "threads", "overrides") and v != now[k]}
+        changed = {
+            k: (v, now[k])
+            for k, v in saved_cfg.to_json().items()
+            if k not in ("epochs", "threads", "overrides") and v != now[k]
+        }
         if changed:
-            print(f"note: {run_dir} resumes with changed settings: "
-                  + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
+            print(
+                f"note: {run_dir} resumes with changed settings: "
+                + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
+            )
         saved_state = restore(model, venv, payload)
         state.update(saved_state)
         kept = load_replay_buffer(run_dir, model, state["env_steps"]) if cfg.keep_buffer else 0
         if kept and reward_kwargs(saved_cfg) != reward_kwargs(cfg):
-            print(f"note: the reward changed; {rescore_replay_buffer(model)} of the {kept} restored transitions' "
-                  "stored rewards re-scored")
+            print(
+                f"note: the reward changed; {rescore_replay_buffer(model)} of the {kept} restored transitions' "
+                "stored rewards re-scored"
+            )
         if "buffer_losses" not in saved_state:  # a checkpoint from before buffers were kept: every resume lost it
             state["buffer_losses"] = max(0, int(state.get("stages", 1)) - 1)
         if not kept:
             # no buffer to go on with: collect fresh data before updating again
             model.learning_starts = model.num_timesteps + cfg.learning_starts
             state["buffer_losses"] = int(state["buffer_losses"]) + 1
-        print(f"resumed {run_dir} at epoch {state['epoch']} ({state['env_steps']} env steps) from {payload['path']}"
-              f"; replay buffer: {f'{kept} transitions restored' if kept else 'empty'}")
+        print(
+            f"resumed {run_dir} at epoch {state['epoch']} ({state['env_steps']} env steps) from {payload['path']}"
+            f"; replay buffer: {f'{kept} transitions restored' if kept else 'empty'}"
+        )
     state["stages"] = int(state.get("stages", 0)) + 1
     rows = _read_progress(run_dir / PROGRESS, state["epoch"])
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
     val_env = make_env(reward=cfg.reward, max_steps=300)
     std_env = make_env(reward="sparse", max_steps=100)
-    validator = (AsyncValidator(cfg.reward, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed)
-                 if cfg.async_validation else None)
+    validator = (
+        AsyncValidator(cfg.reward, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed)
+        if cfg.async_validation
+        else None
+    )
 
     def finish(row: dict[str, Any], policy: Any, at: dict[str, Any]) -> None:
         """One validated epoch: its row in the curve, the latest / best / top-k policies."""
@@ -139,13 +163,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
             _keep_top(run_dir / TOP, policy, meta, [r for r in rows if r.get("success_01", "") != ""], cfg.keep_top)
         if bar is not None:
             bar.set_postfix(succ=f"{row['success_01']:.2f}", std=f"{row['standard_success']:.2f}", drops=row["drops"])
+
     start_wall = time.time() - float(state["wall_clock_s"])
     stage_start = time.time()
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=cfg.epochs, initial=state["epoch"], desc=f"{cfg.algo}/{cfg.reward}/seed{cfg.seed}", unit="epoch")
+        bar = tqdm(
+            total=cfg.epochs, initial=state["epoch"], desc=f"{cfg.algo}/{cfg.reward}/seed{cfg.seed}", unit="epoch"
+        )
     try:
         while state["epoch"] < cfg.epochs:
             t0 = time.time()
@@ -158,8 +185,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
                 policy = export_policy(model, venv, cfg)
                 state["wall_clock_s"] = time.time() - start_wall
                 row = {
-                    "epoch": state["epoch"], "env_steps": state["env_steps"], "gradient_steps": state["gradient_steps"],
-                    "wall_clock_s": round(state["wall_clock_s"], 1), "env_steps_per_s": round(epoch_rate, 1),
+                    "epoch": state["epoch"],
+                    "env_steps": state["env_steps"],
+                    "gradient_steps": state["gradient_steps"],
+                    "wall_clock_s": round(state["wall_clock_s"], 1),
+                    "env_steps_per_s": round(epoch_rate, 1),
                     "learner": learner_label(model),
                     **{k: round(v, 5) for k, v in getattr(model, "last_losses", {}).items()},
                 }
@@ -168,8 +198,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
                     _save_policy_dir(policy, snap, {"epoch": state["epoch"], "pending_validation": True})
                     validator.submit(state["epoch"], snap, row, payload=(policy, dict(state)))
                 else:
-                    row.update(validation_numbers(policy, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed,
-                                                  val_env, std_env))
+                    row.update(
+                        validation_numbers(
+                            policy, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed, val_env, std_env
+                        )
+                    )
                     finish(row, policy, dict(state))
             if validator is not None:
                 for row, (policy, at) in validator.ready():
@@ -201,9 +234,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, max_minu
         std_env.close()
         venv.close()
     best = max(rows, key=lambda r: float(r["success_01"]), default={})
-    return RunResult(run_dir, int(state["epoch"]), int(state["env_steps"]), float(state["wall_clock_s"]),
-                     rows[-1] if rows else {}, dict(best))
-
+    return RunResult(
+        run_dir,
+        int(state["epoch"]),
+        int(state["env_steps"]),
+        float(state["wall_clock_s"]),
+        rows[-1] if rows else {},
+        dict(best),
+    )
 
 
 def learner_label(model: Any) -> str:
@@ -222,10 +260,16 @@ def git_commit() -> str:
     from efold_lib.paths import REPO_DIR
 
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_DIR, capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_DIR,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO_DIR, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO_DIR,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
@@ -246,11 +290,15 @@ def regenerate_command(cfg: TrainConfig) -> str:
         extra = " ".join(flag(k, v) for k, v in sorted(cfg.overrides.items()))
         return f"python -m efold_lib train --recipe {cfg.recipe} --seed {cfg.seed}" + (f" {extra}" if extra else "")
     base = _Cfg().to_json()
-    diff = {k: v for k, v in cfg.to_json().items() if k not in ("seed", "reward", "recipe", "overrides")
-            and v != base.get(k)}
+    diff = {
+        k: v
+        for k, v in cfg.to_json().items()
+        if k not in ("seed", "reward", "recipe", "overrides") and v != base.get(k)
+    }
     extra = " ".join(flag(k, v) for k, v in sorted(diff.items()))
-    return (f"python -m efold_lib train --reward {cfg.reward} --seed {cfg.seed} --out runs"
-            + (f" {extra}" if extra else ""))
+    return f"python -m efold_lib train --reward {cfg.reward} --seed {cfg.seed} --out runs" + (
+        f" {extra}" if extra else ""
+    )
 
 
 _COMMIT: list[str] = []
@@ -268,7 +316,7 @@ def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) 
         "command": regenerate_command(cfg),
         "git_commit": _COMMIT[0],
         "checkpoint": f"data/checkpoints/{run_name(cfg)}/checkpoint.pt (the run's checkpoint at epoch "
-                      f"{state['epoch']}, committed with --snapshot)",
+        f"{state['epoch']}, committed with --snapshot)",
         "config": cfg.to_json(),
         "learner": row.get("learner", ""),
         "seed": cfg.seed,
@@ -280,8 +328,9 @@ def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) 
         "wall_clock_hours": round(state["wall_clock_s"] / 3600.0, 3),
         "training_stages": state.get("stages", 1),
         "replay_buffer_note": _buffer_note(state),
-        "validation": {k: row.get(k, "") for k in ("success_01", "success_005", "drops", "standard_success",
-                                                    "standard_drops")},
+        "validation": {
+            k: row.get(k, "") for k in ("success_01", "success_005", "drops", "standard_success", "standard_drops")
+        },
         "versions": versions(),
     }
 
@@ -291,8 +340,10 @@ def _buffer_note(state: dict[str, Any]) -> str:
     lost = int(state.get("buffer_losses", resumes))
     if resumes == 0:
         return "trained in one stage (one replay buffer throughout)"
-    return (f"{resumes} resume(s); the replay buffer was restored at {resumes - lost} and lost at {lost} "
-            "(those stages started with an empty buffer)")
+    return (
+        f"{resumes} resume(s); the replay buffer was restored at {resumes - lost} and lost at {lost} "
+        "(those stages started with an empty buffer)"
+    )
 
 
 def _keep_top(top_dir: Path, policy: Any, meta: dict[str, Any], rows: list[dict[str, Any]], k: int) -> None:
@@ -301,6 +352,7 @@ def _keep_top(top_dir: Path, policy: Any, meta: dict[str, Any], rows: list[dict[
 
     Only epochs whose policy is in ``top_dir`` compete with this one: the rows of a run from before ``keep_top``
     (or of the run a fork was copied from) have no policy to keep and do not crowd new epochs out."""
+
     def key(r: dict[str, Any]) -> tuple[float, float, float, int]:
         return float(r["success_01"]), float(r["success_005"]), -float(r["drops"]), int(float(r["epoch"]))
 

@@ -20,8 +20,11 @@ def run_name(cfg: TrainConfig | dict[str, Any]) -> str:
     d = cfg.to_json() if isinstance(cfg, TrainConfig) else cfg
     if not d.get("recipe"):
         return f"{d['algo']}-{d['reward']}-seed{d['seed']}"
-    tail = "".join(f"-{k.replace('_', '')}{_name_value(v)}" for k, v in sorted(d.get("overrides", {}).items())
-                   if k not in OPERATIONAL)
+    tail = "".join(
+        f"-{k.replace('_', '')}{_name_value(v)}"
+        for k, v in sorted(d.get("overrides", {}).items())
+        if k not in OPERATIONAL
+    )
     return f"{d['recipe']}{tail}-seed{d['seed']}"
 
 
@@ -47,12 +50,14 @@ def curve_name(cfg: dict[str, Any]) -> str:
     recipe's critic clip (the first dense runs clipped to the dense reward's range; for sparse the two agree), and
     ``_lr<rate>`` when the learning rate is not the recipe's (``_lr3e-04``: a run, or a fork of one, at 3e-4), and
     ``_bs<N>`` when the minibatch is not the recipe's 256, and ``_al2<w>`` when the actor's action penalty is not 1,
-    and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose reward is not ``-d + 1`` (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal
-    normaliser takes in HER's relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
+    and ``_dscale<k>`` / ``_dbonus<r_b>`` for a dense run whose reward is not ``-d + 1``
+    (``_dscale0.318_dbonus0``: ``-d/pi``, no bonus), and ``_her_gstats`` when the goal normaliser takes in HER's
+    relabelled goals (:attr:`TrainConfig.goal_stats`; the runs before it did not), and
     ``_dropfail`` when a dropped block scores as a failure for every goal (:attr:`TrainConfig.drop_fails`), and
     ``_thr<theta>`` for a sparse run whose reward threshold is not 0.1 rad (``_thr0.05``), and ``_mixed_goals<F>``
     when only a fraction F of the episodes get human-like goals (:attr:`TrainConfig.human_fraction`), and
-    ``_vmax<v>`` when those goals move faster or slower than the default 2 rad/s (:attr:`TrainConfig.human_max_speed`)."""
+    ``_vmax<v>`` when those goals move faster or slower than the default 2 rad/s
+    (:attr:`TrainConfig.human_max_speed`)."""
     tail = "" if cfg.get("human_goals", True) else "_upstream_goals"
     frac = float(cfg.get("human_fraction", 1.0))
     if cfg.get("human_goals", True) and frac < 1.0:

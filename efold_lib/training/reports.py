@@ -50,7 +50,8 @@ def training_table(directory: str | Path | None = None) -> str:
         rate = float(last["env_steps"]) / max(float(last["wall_clock_s"]), 1e-9)
         reach = " | ".join("-" if (h := hours_to_reach(rows, lv)) is None else f"{h:.2f}" for lv in REACH_LEVELS)
         lines.append(
-            f"| {stem} | {last['epoch']} | {int(float(last['env_steps'])):,} | {float(last['wall_clock_s']) / 3600:.2f} "
+            f"| {stem} | {last['epoch']} | {int(float(last['env_steps'])):,} "
+            f"| {float(last['wall_clock_s']) / 3600:.2f} "
             f"| {rate:.0f} | {float(last['success_01']):.2f} ({best:.2f}) | {float(last['success_005']):.2f} "
             f"| {last['drops']} | {float(last['standard_success']):.2f} ({best_std:.2f}) | {reach} |"
         )
@@ -80,10 +81,13 @@ def window_table(first: int, last: int, runs: list[str] | None = None, directory
         s5 = np.mean([float(r["success_005"]) for r in rows])
         drops = sum(int(float(r["drops"])) for r in rows)
         e0, e1 = int(float(rows[0]["epoch"])), int(float(rows[-1]["epoch"]))
-        per_epoch = ((float(rows[-1]["wall_clock_s"]) - float(rows[0]["wall_clock_s"])) / (e1 - e0)
-                     if e1 > e0 else math.nan)
-        lines.append(f"| {stem} | {len(rows)} | {s.mean():.2f} ({s.min():.2f}-{s.max():.2f}) | {s5:.2f} | {drops} "
-                     f"| {per_epoch:.0f} |")
+        per_epoch = (
+            (float(rows[-1]["wall_clock_s"]) - float(rows[0]["wall_clock_s"])) / (e1 - e0) if e1 > e0 else math.nan
+        )
+        lines.append(
+            f"| {stem} | {len(rows)} | {s.mean():.2f} ({s.min():.2f}-{s.max():.2f}) | {s5:.2f} | {drops} "
+            f"| {per_epoch:.0f} |"
+        )
     return "\n".join(lines)
 
 

@@ -19,8 +19,17 @@ def _sweep_job(cfg_json: dict[str, Any], out: str, max_minutes: float | None) ->
     cfg = TrainConfig.from_json(cfg_json)
     run_dir = Path(out) / f"{cfg.algo}-{cfg.reward}-seed{cfg.seed}"
     r = train(cfg, run_dir, progress=False, max_minutes=max_minutes)
-    return {"reward": cfg.reward, "algo": cfg.algo, "seed": cfg.seed, "run_dir": str(run_dir), "epochs": r.epochs,
-            "env_steps": r.env_steps, "wall_clock_s": r.wall_clock_s, "last": r.last, "best": r.best}
+    return {
+        "reward": cfg.reward,
+        "algo": cfg.algo,
+        "seed": cfg.seed,
+        "run_dir": str(run_dir),
+        "epochs": r.epochs,
+        "env_steps": r.env_steps,
+        "wall_clock_s": r.wall_clock_s,
+        "last": r.last,
+        "best": r.best,
+    }
 
 
 def sweep(
@@ -77,9 +86,9 @@ def sweep(
     raise ValueError(f"unknown engine {engine!r}; use 'local' or 'ray'")
 
 
-
 def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
-    """Copy a run's exported policy (``best`` or ``policy`` = latest) to ``data/policies/<name>/`` and its curve to ``data/training/``."""
+    """Copy a run's exported policy (``best`` or ``policy`` = latest) to ``data/policies/<name>/``
+    and its curve to ``data/training/``."""
     run_dir = Path(run_dir)
     src = run_dir / which
     if not (src / "policy.json").exists():
@@ -94,7 +103,6 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
     os.replace(tmp, dest)
     ship_curve(run_dir)
     return dest
-
 
 
 def ship_curve(run_dir: str | Path) -> Path:
