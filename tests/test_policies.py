@@ -389,7 +389,8 @@ def test_malicious_sb3_zip_is_refused(tmp_path: pathlib.Path) -> None:
 
 def test_source_never_unpickles() -> None:
     """Static guard: no pickle.load, and every torch.load passes weights_only=True."""
-    source = pathlib.Path(policies.__file__).read_text()
+    here = pathlib.Path(policies.__file__)  # policies.py and the policy_*.py modules it re-exports
+    source = "\n".join(p.read_text() for p in [here, *sorted(here.parent.glob("policy_*.py"))])
     assert not re.search(r"pickle\.loads?\(", source)
     assert ".load(path" not in source.replace("torch.load(path", "")  # e.g. no DDPG.load(path)
     calls = re.findall(r"torch\.load\(([^\n]*)\)", source)
