@@ -61,7 +61,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_soak(args: argparse.Namespace) -> int:
-    from efold_lib.bench import soak
+    from efold_lib.soak import soak
 
     if not (math.isfinite(args.seconds) and args.seconds > 0) or not (math.isfinite(args.sample) and args.sample > 0):
         raise CliError("--seconds and --sample must be positive numbers")
