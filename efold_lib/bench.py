@@ -221,11 +221,11 @@ PROFILES: dict[str, dict[str, Any]] = {
     "eager": {"compile": False},
     "compiled": {"compile": True},
     "compiled_bf16": {"compile": True, "precision": "bf16"},
-    "twocore": {"compile": True, "threads": 2, "overlap": True},
+    "twocore": {"compile": True, "precision": "bf16", "overlap": True},
 }
 """Epoch profiles (:func:`efold_lib.profiling.profile_epoch`) of the paper's recipe: the eager learner (before), the
-compiled fp32 and bf16 learners, and one run using both cores (two torch threads, the validation overlapped in the
-second process)."""
+compiled fp32 and bf16 learners, and one run using both cores: the bf16 learner on one, the validation overlapped in
+the second process on the other (a second torch thread for the learner would compete with that validation)."""
 
 
 def _m_profile(name: str, seconds: float) -> dict[str, Any]:
@@ -495,7 +495,7 @@ def bench_markdown(res: dict[str, Any]) -> str:
     """The bench as a Markdown table (for the README)."""
     m = res["machine"]
     r = res["results"]
-    rt = res["ratios"]
+    rt = {k: math.nan if v is None else v for k, v in res["ratios"].items()}  # JSON writes NaN as null
     lines = [
         f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {m.get('cpu')} "
         f"({m.get('cpus')} CPUs), Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
@@ -506,6 +506,8 @@ def bench_markdown(res: dict[str, Any]) -> str:
     ]
 
     def row(name: str, text: str) -> None:
+        if name not in r:  # a bench run with --only: no row for what it did not measure
+            return
         lines.append(f"| {name} | {text} | {r.get(name, {}).get('peak_rss_mb', math.nan):.0f} |")
 
     def val(name: str, key: str) -> float:
@@ -579,7 +581,7 @@ def bench_markdown(res: dict[str, Any]) -> str:
         if x.get("overlapped_validation_s"):
             text += (
                 f"; validation overlapped in the second process, done {x['overlapped_validation_s']:.1f} s "
-                "after the epoch's start"
+                "after the epoch's start (its own core-seconds, about the validation's, are not in this row)"
             )
         row(n, text)
     for n in MEASUREMENTS:

@@ -50,7 +50,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     res = run_bench(quick=args.quick, only=args.only, progress=lambda s: print(s, file=sys.stderr))
     if args.json is not None:
         emit_json(res, args.json)
-    md = bench_markdown(res) if not args.only else json.dumps(res["results"], indent=1)
+    md = bench_markdown(res)
     if args.markdown is not None:
         try:
             args.markdown.write_text(md, encoding="utf-8")
