@@ -34,6 +34,7 @@ __all__ = [
     "CONTROL_HZ",
     "DT",
     "SCREEN_SEED",
+    "SPEED_SEED",
     "SELECTION_SEED",
     "STDOUT",
     "SUCCESS_THRESHOLDS",
@@ -63,6 +64,8 @@ SELECTION_SEED: int = 30_000
 """First seed of the selection set that ranks a run's kept epochs (``evaluate --rank``)."""
 SCREEN_SEED: int = 50_000
 """First seed of the screen that gates a candidate before the tables (``evaluate --screen``)."""
+SPEED_SEED: int = 60_000
+"""First seed of the block-speed measurement (:func:`efold_lib.evaluation.speed.block_speed`)."""
 
 # --------------------------------------------------------------------------- thresholds
 SUCCESS_THRESHOLDS: tuple[float, float] = (0.1, 0.05)

@@ -1,0 +1,91 @@
+"""How fast a policy can turn the block: large steps, and the block's own angular speed while it turns.
+
+The goal jumps by ``amplitude`` rad at step ``onset`` and is held; the block's z angle is recorded each control
+step (0.04 s). A trial's *sustained* speed is the mean of its 10 fastest steps (rad/step), its *peak* the fastest
+one; the 5 % settling step is the first step after which the error stays within 5 % of the amplitude. This is the
+speed that training goals of an anticipating policy may ask for: goals faster than the hand can turn the block
+teach nothing but lag.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from efold_lib.common import DT, SPEED_SEED
+from efold_lib.evaluation.rollouts import rollout
+from efold_lib.evaluation.trials import resolve_policy
+from efold_lib.goals import Step
+
+FASTEST: int = 10
+"""Steps averaged for a trial's sustained speed."""
+
+
+def turn_speed(angle: np.ndarray, onset: int, amplitude: float, fastest: int = FASTEST) -> dict[str, Any]:
+    """Sustained and peak speed (rad/step, in the step's direction) and the 5 % settling step of one trial's block
+    angle record ``angle`` (rad, continuous, one value per step) for a step of ``amplitude`` rad at ``onset``."""
+    if not np.isfinite(amplitude) or amplitude == 0:
+        raise ValueError(f"amplitude must be a finite non-zero angle in rad, got {amplitude!r}")
+    a = np.asarray(angle, dtype=float)
+    if a.ndim != 1 or a.size <= onset + fastest or not np.all(np.isfinite(a)):
+        raise ValueError("angle must be a finite 1-d record longer than onset + fastest steps")
+    v = np.diff(a[onset:]) * np.sign(amplitude)  # towards the goal is positive
+    top = np.sort(v)[-fastest:]
+    err = np.abs(a - amplitude)  # the goal is the absolute angle `amplitude`; the block starts at 0 rad
+    band = 0.05 * abs(amplitude)
+    outside = np.nonzero(err[onset:] > band)[0]
+    if outside.size == 0:
+        settle: int | None = 0
+    elif outside[-1] + 1 < err.size - onset:
+        settle = int(outside[-1] + 1)
+    else:
+        settle = None  # still outside the band at the end of the record
+    return {"sustained_rad_per_step": float(top.mean()), "peak_rad_per_step": float(top[-1]), "settling_steps": settle}
+
+
+def block_speed(
+    policy: Any,
+    amplitudes: tuple[float, ...] = (2.0, 3.0),
+    trials: int = 10,
+    steps: int = 180,
+    onset: int = 10,
+    seed: int = SPEED_SEED,
+) -> dict[str, Any]:
+    """:func:`turn_speed` over ``trials`` seeded trials per amplitude (trial ``i`` uses ``seed + i``, from a block at
+    0 rad). Returns per amplitude the trials and their summary: mean sustained and peak speed (rad/step and rad/s),
+    the largest sustained speed, the settled trials and their mean settling steps, and the drops."""
+    if trials < 1 or steps <= onset + FASTEST:
+        raise ValueError(f"need trials >= 1 and steps > onset + {FASTEST}, got {trials}, {steps}")
+    pol = resolve_policy(policy)
+    out: dict[str, Any] = {
+        "seed": int(seed),
+        "trials": int(trials),
+        "steps": int(steps),
+        "onset": int(onset),
+        "dt_s": DT,
+        "amplitudes": {},
+    }
+    for amp in amplitudes:
+        rows = []
+        for i in range(trials):
+            r = rollout(pol, Step(onset, float(amp)), steps, reward="sparse", seed=int(seed) + i, initial_angle=0.0)
+            row = {"seed": int(seed) + i, "dropped": r.dropped or r.diverged or r.steps < steps}
+            if not row["dropped"]:
+                row.update(turn_speed(r.angle, onset, float(amp)))
+            rows.append(row)
+        ok = [x for x in rows if not x["dropped"]]
+        settled = [x["settling_steps"] for x in ok if x["settling_steps"] is not None]
+        sus = np.array([x["sustained_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
+        peak = np.array([x["peak_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
+        out["amplitudes"][f"{amp:g}"] = {
+            "sustained_rad_per_step_mean": float(sus.mean()),
+            "sustained_rad_per_step_max": float(sus.max()),
+            "peak_rad_per_step_mean": float(peak.mean()),
+            "sustained_rad_per_s_mean": float(sus.mean() / DT),
+            "settled": len(settled),
+            "settling_steps_mean": float(np.mean(settled)) if settled else None,
+            "drops": len(rows) - len(ok),
+            "rows": rows,
+        }
+    return out

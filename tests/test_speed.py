@@ -1,0 +1,42 @@
+"""The block-speed measurement: its arithmetic on made-up records, and a real run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from efold_lib.evaluation.speed import FASTEST, block_speed, turn_speed
+
+
+def test_turn_speed_on_a_ramp_that_settles():
+    onset, amp = 5, 2.0
+    # 0.125 rad per step (exact in binary) from the step after the onset: 0.125 k at step onset + k
+    ramp = np.concatenate([np.zeros(onset + 1), np.linspace(0.125, 2.0, 16), np.full(30, 2.0)])
+    r = turn_speed(ramp, onset, amp)
+    assert r["sustained_rad_per_step"] == pytest.approx(0.125, abs=1e-12)
+    assert r["peak_rad_per_step"] == pytest.approx(0.125, abs=1e-12)
+    # within 5 % (0.1 rad) of 2 rad only from 2.0 on (1.875 is 0.125 short): the 16th step after the onset
+    assert r["settling_steps"] == 16
+    down = turn_speed(-ramp, onset, -amp)  # a step the other way has the same speeds
+    assert down == r
+
+
+def test_a_record_that_never_settles_says_so_and_bad_input_is_refused():
+    assert turn_speed(np.linspace(0, 1.0, 60), 5, 2.0)["settling_steps"] is None
+    for bad in (dict(amplitude=0.0), dict(amplitude=float("nan"))):
+        with pytest.raises(ValueError, match="amplitude"):
+            turn_speed(np.zeros(60), 5, **bad)
+    with pytest.raises(ValueError, match="record"):
+        turn_speed(np.zeros(5 + FASTEST), 5, 1.0)
+    with pytest.raises(ValueError, match="record"):
+        turn_speed(np.array([0.0] * 30 + [np.nan] * 30), 5, 1.0)
+
+
+def test_block_speed_of_a_real_policy_and_of_zero_actions():
+    r = block_speed("efold-authors", amplitudes=(2.0,), trials=2, steps=80)
+    s = r["amplitudes"]["2"]
+    assert s["drops"] == 0 and len(s["rows"]) == 2
+    assert 0.05 < s["sustained_rad_per_step_mean"] < 0.5  # it turns the block towards the goal
+    assert s["sustained_rad_per_s_mean"] == pytest.approx(s["sustained_rad_per_step_mean"] / 0.04)
+    z = block_speed("zero", amplitudes=(2.0,), trials=1, steps=40)["amplitudes"]["2"]
+    assert z["drops"] == 1 or z["sustained_rad_per_step_mean"] < s["sustained_rad_per_step_mean"] / 3
