@@ -230,6 +230,14 @@ def frame_strip(
     return fig
 
 
+def _column(values: list[str]) -> np.ndarray:
+    """A curve's column as floats (``""``: NaN), or as text for a column that is not numeric (``learner``)."""
+    try:
+        return np.array([float(v) if v not in ("", None) else np.nan for v in values])
+    except ValueError:
+        return np.array(values, dtype=object)
+
+
 def load_curves(pattern: str, directory: str | os.PathLike[str] | None = None) -> dict[str, dict[str, np.ndarray]]:
     """Training curves (``progress.csv`` files) matching a glob ``pattern`` under ``directory``.
 
@@ -246,7 +254,7 @@ def load_curves(pattern: str, directory: str | os.PathLike[str] | None = None) -
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
         if rows:
-            out[path.stem] = {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
+            out[path.stem] = {k: _column([r[k] for r in rows]) for k in rows[0]}
     return out
 
 

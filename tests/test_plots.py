@@ -207,3 +207,18 @@ def test_show_figure_displays_once_and_closes_the_figure(monkeypatch):
     plots.show_figure(ax, "An empty plot.")
     assert len(shown) == 1 and shown[0][1] is True and shown[0][0]["text/plain"] == "An empty plot."
     assert not plt.fignum_exists(fig.number)
+
+
+def test_curves_with_text_columns_load_and_plot(tmp_path):
+    from efold_lib.plots import load_curves, plot_curves
+
+    (tmp_path / "a-seed0.csv").write_text(
+        "epoch,env_steps,wall_clock_s,success_01,learner,validator_note\n"
+        "2,20000,100,0.1,compiled-fp32,\n4,40000,200,0.3,compiled-fp32,validator crashed\n"
+    )
+    curves = load_curves("*.csv", tmp_path)
+    c = curves["a-seed0"]
+    assert c["success_01"].tolist() == [0.1, 0.3] and list(c["learner"]) == ["compiled-fp32"] * 2
+    assert list(c["validator_note"]) == ["", "validator crashed"]
+    ax = plot_curves(curves, x="env_steps")
+    assert len(ax.lines) >= 1
