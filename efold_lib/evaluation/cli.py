@@ -205,7 +205,7 @@ def _engine_args(p: argparse.ArgumentParser) -> None:
         "--engine",
         choices=list(ENGINES),
         default="local",
-        help="spawned process pool (default) or Ray tasks (pip install ray; see README 'Scaling out')",
+        help="spawned process pool (default) or Ray tasks (pip install ray; see docs/scaling.md)",
     )
     p.add_argument(
         "--ray-address",
