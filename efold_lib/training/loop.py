@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import platform
@@ -253,6 +254,7 @@ def learner_label(model: Any) -> str:
     return "eager-fp32"
 
 
+@functools.cache
 def git_commit() -> str:
     """The repository's commit (``HEAD``, with ``+dirty`` when tracked files differ), or ``"unknown"`` outside git."""
     import subprocess
@@ -277,7 +279,6 @@ def git_commit() -> str:
 
 def regenerate_command(cfg: TrainConfig) -> str:
     """The one command that trains this run again: its recipe, seed and overrides (or every setting without one)."""
-    from efold_lib.training.config import TrainConfig as _Cfg
 
     def flag(k: str, v: Any) -> str:
         if isinstance(v, bool):
@@ -289,7 +290,7 @@ def regenerate_command(cfg: TrainConfig) -> str:
     if cfg.recipe:
         extra = " ".join(flag(k, v) for k, v in sorted(cfg.overrides.items()))
         return f"python -m efold_lib train --recipe {cfg.recipe} --seed {cfg.seed}" + (f" {extra}" if extra else "")
-    base = _Cfg().to_json()
+    base = TrainConfig().to_json()
     diff = {
         k: v
         for k, v in cfg.to_json().items()
@@ -301,20 +302,15 @@ def regenerate_command(cfg: TrainConfig) -> str:
     )
 
 
-_COMMIT: list[str] = []
-
-
 def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     from efold_lib.training.names import run_name
 
-    if not _COMMIT:
-        _COMMIT.append(git_commit())
     return {
         "trained_by": "efold_lib.train",
         "recipe": cfg.recipe,
         "run": run_name(cfg),
         "command": regenerate_command(cfg),
-        "git_commit": _COMMIT[0],
+        "git_commit": git_commit(),
         "checkpoint": f"data/checkpoints/{run_name(cfg)}/checkpoint.pt (the run's checkpoint at epoch "
         f"{state['epoch']}, committed with --snapshot)",
         "config": cfg.to_json(),
