@@ -30,6 +30,8 @@ class PaperTables:
     table4: dict[str, dict[str, float]] = field(default_factory=dict)
     """Per ``"<policy>+<sensor>"`` (``dense+camera``, ...; ``direct`` for direct control): the human-online cells
     that the paper prints, of ``{"mse" (rad, as printed), "saturation_pct", "drop_pct", "hits", "failures"}``."""
+    training_final: dict[str, float] = field(default_factory=dict)
+    """Per reward (``dense``, ``sparse``): the validation success the paper reaches after 200 epochs (Fig. 5)."""
     source: str | None = None
     """The file the numbers came from (relative to the repository root when it is next to it, as
     ``../shared/paper/efold-tables.json``); ``None`` when there are none."""
@@ -90,9 +92,10 @@ def load_paper_tables(path: str | os.PathLike[str] = PAPER_TABLES_JSON) -> Paper
             }
             for row in data.get("table_IV_human_online_5_tests", [])
         }
+        final = {str(k).lower(): float(v) for k, v in data.get("training_success_final", {}).items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{p}: not the paper's tables ({type(exc).__name__}: {exc})") from None
-    return PaperTables(table2=t2, table3=t3, table4=t4, source=_shown(p))
+    return PaperTables(table2=t2, table3=t3, table4=t4, training_final=final, source=_shown(p))
 
 
 def _shown(path: Path) -> str:

@@ -185,3 +185,16 @@ def test_a_sidecar_names_its_recipe_commit_checkpoint_and_command():
     assert regenerate_command(old) == (
         "python -m efold_lib train --reward sparse --seed 1 --out runs --drop-fails off --learning-rate 0.0001"
     )
+
+
+def test_the_papers_fig5_levels_are_read_from_its_tables_file(tmp_path):
+    import json as _json
+
+    from efold_lib.paper import load_paper_tables
+    from efold_lib.paths import PAPER_TABLES_JSON
+
+    if PAPER_TABLES_JSON.exists():
+        want = _json.loads(PAPER_TABLES_JSON.read_text())["training_success_final"]
+        assert load_paper_tables().training_final == {k.lower(): float(v) for k, v in want.items()}
+    missing = load_paper_tables(tmp_path / "absent.json")
+    assert missing.training_final == {} and "not in this checkout" in missing.missing
