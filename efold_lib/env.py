@@ -34,6 +34,26 @@ key                   shape  content                                         uni
                              quaternion ``[cos(g/2), 0, 0, sin(g/2)]``
 ====================  =====  ==============================================  ==========
 
+With ``goal_rate=True`` both goals get an eighth entry, the end effect's rotational speed (the paper's
+psi-dot), so a policy can see where the operator is going, not only where they are:
+
+=========================  ==============================================================  ======
+entry                      content                                                         units
+=========================  ==============================================================  ======
+``achieved_goal[7]``       the block's angular velocity about the world z axis (its body-  rad/s
+                           frame angular velocity, ``observation[51:54]``, rotated to the
+                           world; equal to ``observation[53]`` while the block lies flat)
+``desired_goal[7]``        the goal's rate: the rate given to :meth:`EfoldBlockEnv.set_goal`  rad/s
+                           (an IMU's gyro), else the causal backward difference of the
+                           goal angle, ``(g_{t+1} - g_t) / dt`` (the newest goal minus the
+                           one the last step ran with; 0 after a reset). The difference
+                           of a goal that changes once per step is the mean rate over
+                           that step, half a step (20 ms) behind the newest goal.
+=========================  ==============================================================  ======
+
+The rewards read the pose entries only, so HER's relabelled goals stay consistent: a relabelled goal is the
+block's own pose *and* rate at a later step. Policies trained on 7-entry goals read the first 7 entries.
+
 Action: ``Box(-1, 1, (20,))``, absolute joint targets of the 20 actuators
 scaled to their control ranges (upstream's table of channels applies).
 Out-of-range values are clipped; non-finite ones are refused.
@@ -91,6 +111,12 @@ from gymnasium.utils import EzPickle
 
 from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
 from efold_lib.common import SUCCESS_THRESHOLDS
+from efold_lib.rotations import _distance_scalar as _distance_scalar
+from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, world_z_rate
+from efold_lib.rotations import quat_yaw as quat_yaw
+from efold_lib.rotations import rotation_distance as rotation_distance
+from efold_lib.rotations import wrap_angle as wrap_angle
+from efold_lib.rotations import z_quat as z_quat
 
 with contextlib.redirect_stderr(io.StringIO()):  # gymnasium_robotics prints an unrelated Adroit notice on import
     from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
@@ -121,71 +147,6 @@ TOP_CAMERA = {"distance": 0.32, "azimuth": 90.0, "elevation": -90.0}
 SIDE_CAMERA = {"distance": 0.5, "azimuth": 55.0, "elevation": -25.0, "lookat": (1.0, 0.96, 0.14)}
 
 
-def z_quat(angle: float | np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation by ``angle`` rad about the world z axis (vectorised)."""
-    half = 0.5 * np.asarray(angle, dtype=np.float64)
-    zeros = np.zeros_like(half)
-    return np.stack([np.cos(half), zeros, zeros, np.sin(half)], axis=-1)
-
-
-def quat_yaw(quat: np.ndarray) -> np.ndarray:
-    """z angle (yaw, rad, in (-pi, pi]) of unit quaternions (w, x, y, z) (vectorised over the last axis)."""
-    q = np.asarray(quat, dtype=np.float64)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def rotation_distance(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
-    """Angle (rad, in [0, pi]) of the rotation between unit quaternions: ``2 arccos(|<q_a, q_b>|)``.
-
-    Equal for ``q`` and ``-q``. Inputs are ``(..., 4)`` and are normalised here.
-    """
-    a = np.asarray(quat_a, dtype=np.float64)
-    b = np.asarray(quat_b, dtype=np.float64)
-    # the sums in a fixed order, as in _distance_scalar, so one goal and a batch of them agree bit for bit
-    a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    b0, b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
-    nb = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
-    dot = np.abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
-    return 2.0 * np.arccos(np.minimum(dot, 1.0))
-
-
-def _distance_scalar(a: np.ndarray, b: np.ndarray) -> float:
-    """:func:`rotation_distance` of two single quaternions with float math (the per-step path: NumPy's per-call
-    overhead on 4-element arrays costs more than the arithmetic)."""
-    a0, a1, a2, a3 = a.tolist()
-    b0, b1, b2, b3 = b.tolist()
-    na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
-    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
-    dot = abs(a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3) / (na * nb)
-    return 2.0 * float(np.arccos(min(dot, 1.0)))  # NumPy's arccos, as the batch path (math.acos can differ by an ulp)
-
-
-def _tilt_scalar(q: np.ndarray) -> float:
-    """Angle (rad, [0, pi]) between the body z axis of unit-ish quaternion ``q`` (w, x, y, z) and the world z axis."""
-    n2 = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if not (n2 > 0.0 and math.isfinite(n2)):
-        return 0.0
-    c = 1.0 - 2.0 * float(q[1] * q[1] + q[2] * q[2]) / n2
-    return math.acos(min(1.0, max(-1.0, c)))
-
-
-def _yaw_scalar(q: np.ndarray) -> float:
-    w, x, y, z = q.tolist()
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def _wrap_scalar(x: float) -> float:
-    return math.pi - (math.pi - x) % (2.0 * math.pi)
-
-
-def wrap_angle(x: float | np.ndarray) -> np.ndarray:
-    """Map angles (rad) to (-pi, pi]."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.pi - np.mod(np.pi - x, 2.0 * np.pi)
-
-
 class EfoldBlockEnv(MujocoHandBlockEnv):
     """Goal-conditioned Shadow-hand block rotation with a live end-effect goal (see the module docstring).
 
@@ -209,6 +170,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             docstring); default False, upstream's reward.
         sparse_threshold: rotation error (rad) under which the sparse reward pays 0 instead of -1, in
             (0, pi); default 0.1, upstream's ``rotation_threshold``. A smaller one (0.05) asks for precision.
+        goal_rate: append the goal's and the block's rotational speed (rad/s) to the goals (8 entries, see the
+            module docstring); default False, upstream's 7-entry goals.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -229,6 +192,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         dense_scale: float = 1.0,
         drop_fails: bool = False,
         sparse_threshold: float = SPARSE_THRESHOLD,
+        goal_rate: bool = False,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -255,6 +219,10 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         if not 0.0 < thr < math.pi:
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {sparse_threshold!r}")
         self.sparse_threshold = thr
+        self.goal_rate = bool(goal_rate)
+        self._rate_given: float | None = None
+        self._prev_goal_angle = 0.0
+        self._goal_angle = 0.0
         self.default_goal_source = goal_source
         self.default_initial_angle = initial_angle
         self._goal_source: GoalSource | None = None
@@ -284,6 +252,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             dense_scale,
             drop_fails,
             sparse_threshold,
+            goal_rate,
         )
         self._t = 0
         self._angle = 0.0
@@ -330,6 +299,20 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
     def goal_angle(self) -> float:
         """The goal z angle (rad) for the next step."""
         return self._goal_angle
+
+    @property
+    def goal_rate_value(self) -> float:
+        """The goal's rotational speed (rad/s) the next observation carries (``desired_goal[7]`` with ``goal_rate``):
+        the rate last given to :meth:`set_goal`, else ``(goal_angle - the last step's goal) / dt``."""
+        if self._rate_given is not None:
+            return self._rate_given
+        return (self._goal_angle - self._prev_goal_angle) / DT
+
+    @property
+    def block_rate(self) -> float:
+        """The block's angular velocity about the world z axis (rad/s)."""
+        q = self.data.qpos[self._obj_qpos]
+        return world_z_rate(q[3:7], self.data.qvel[self._obj_qvel][3:6])
 
     @property
     def block_height(self) -> float:
@@ -401,20 +384,15 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         goal[3:] = z_quat(angle)
         return goal
 
-    def set_goal(self, angle: float) -> dict[str, np.ndarray]:
+    def set_goal(self, angle: float, rate: float | None = None) -> dict[str, np.ndarray]:
         """Set the end-effect goal (z angle, rad) for the next step; returns the updated observation.
 
-        Raises ``ValueError`` for a non-finite or non-numeric angle, text and booleans included (it never
-        reaches the goal).
+        ``rate`` (rad/s) is the goal's rotational speed when the sensor measures it (an IMU's gyro); without it the
+        env estimates it from the goal angles (``goal_rate``, see the module docstring). Raises ``ValueError`` for
+        a non-finite or non-numeric angle or rate, text and booleans included (it never reaches the goal).
         """
-        if isinstance(angle, (str, bytes, bool, np.bool_)):
-            raise ValueError(f"goal angle must be a finite number, got {angle!r}")
-        try:
-            value = float(angle)
-        except (TypeError, ValueError):
-            raise ValueError(f"goal angle must be a finite number, got {angle!r}") from None
-        if not math.isfinite(value):
-            raise ValueError(f"goal angle must be a finite number, got {angle!r}")
+        value = _finite_number(angle, "goal angle")
+        self._rate_given = None if rate is None else _finite_number(rate, "goal rate")
         self._goal_angle = value
         self.goal = self._goal_pose(value)
         return self._get_obs()
@@ -479,9 +457,10 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             self.set_goal(options["goal_angle"])
         else:
             self.set_goal(float(quat_yaw(self.goal[3:])))
+        self._prev_goal_angle = self._goal_angle  # no goal history yet: the estimated rate starts at 0
         self._warnings = self._warning_counts()
         obs = self._get_obs()
-        return obs, self._info(obs["achieved_goal"], self.goal, self._goal_angle, False, False)
+        return obs, self._info(obs["achieved_goal"][:7], self.goal, self._goal_angle, False, False)
 
     # ------------------------------------------------------------------ step
     def _warning_counts(self) -> tuple[int, ...]:
@@ -515,7 +494,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
                 "MuJoCo diverged at step %d (warnings bad qacc/qpos/qvel: %s); the episode ends.", self._t, counts
             )
         obs = self._get_obs()
-        achieved = obs["achieved_goal"]
+        achieved = obs["achieved_goal"][:7]
         step_goal, step_goal_angle = self.goal, self._goal_angle
         yaw = _yaw_scalar(achieved[3:])
         self._angle += _wrap_scalar(yaw - self._yaw)
@@ -526,7 +505,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:
             self._goal_from_source(self._t)
-        obs["desired_goal"] = self.goal.copy()
+        self._prev_goal_angle = step_goal_angle
+        obs["desired_goal"] = self._desired_goal()
         info = self._info(achieved, step_goal, step_goal_angle, dropped, diverged, dist)
         terminated = bool(ends)
         truncated = self.compute_truncated(achieved, self.goal, info)
@@ -564,7 +544,16 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         if not np.all(np.isfinite(observation)):  # a diverged state: keep the observation inside its space
             observation = np.nan_to_num(observation, nan=0.0, posinf=0.0, neginf=0.0)
             achieved = observation[-7:].copy()
-        return {"observation": observation, "achieved_goal": achieved, "desired_goal": self.goal.copy()}
+        if self.goal_rate:
+            rate = self.block_rate
+            achieved = np.append(achieved, rate if math.isfinite(rate) else 0.0)
+        return {"observation": observation, "achieved_goal": achieved, "desired_goal": self._desired_goal()}
+
+    def _desired_goal(self) -> np.ndarray:
+        """The goal pose, and with ``goal_rate`` the goal's rate (rad/s) after it."""
+        if self.goal_rate:
+            return np.append(self.goal, self.goal_rate_value)
+        return self.goal.copy()
 
     # ------------------------------------------------------------------ rendering
     def render(
@@ -630,17 +619,17 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         super().close()
 
 
-def _quat_mul(q: np.ndarray, r: np.ndarray) -> np.ndarray:
-    w0, x0, y0, z0 = q
-    w1, x1, y1, z1 = r
-    return np.array(
-        [
-            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
-            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
-        ]
-    )
+def _finite_number(value: Any, what: str) -> float:
+    """``float(value)`` if it is a finite number (not text, not a bool), else ``ValueError`` naming ``what``."""
+    if isinstance(value, (str, bytes, bool, np.bool_)):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a finite number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return out
 
 
 def make_env(
@@ -653,7 +642,7 @@ def make_env(
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
     ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``,
-    ``sparse_threshold``).
+    ``sparse_threshold``, ``goal_rate``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

@@ -30,10 +30,11 @@ from efold_lib.common import atomic_write
 from efold_lib.policy_nets import (
     ACT_DIM,
     DEFAULT_INPUT_KEYS,
-    KEY_DIMS,
+    GOAL_DIM,
     MLPActor,
     NormalizedMLPPolicy,
     _check_backend,
+    key_dims,
 )
 
 __all__ = [
@@ -211,7 +212,8 @@ def load_policy_files(
             raise ValueError(f"unsupported activation/output {arch.get('activation')}/{arch.get('output')}")
         hidden = [int(h) for h in arch["hidden"]]
         input_keys = tuple(arch.get("input_keys", DEFAULT_INPUT_KEYS))
-        input_dim = sum(KEY_DIMS[k] for k in input_keys)
+        dims = key_dims(int(arch.get("goal_dim", GOAL_DIM)))
+        input_dim = sum(dims[k] for k in input_keys)
         actor = MLPActor(input_dim, int(arch.get("act_dim", ACT_DIM)), hidden)
         actor_sd = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
         actor.load_state_dict(actor_sd, strict=True)

@@ -5,6 +5,11 @@ Every policy takes the task's dict observation (``observation`` (61,),
 shape (20,) in [-1, 1]. A batch -- the same dict with a leading dimension N on
 every array -- gives an (N, 20) array (:class:`Policy`).
 
+With the environment's ``goal_rate`` option the goals have an eighth entry, the rotational speed (rad/s) of
+the goal and of the block (:mod:`efold_lib.env`). The goal layouts are prefix-compatible: a policy trained on
+7-entry goals reads the first 7 entries of 8-entry ones and acts as before; a policy trained with the rate
+(``goal_dim = 8``) refuses 7-entry goals with a ``ValueError``.
+
 :class:`NormalizedMLPPolicy` has a torch forward (:meth:`~NormalizedMLPPolicy.act_torch`) and
 a pure-NumPy one (:meth:`~NormalizedMLPPolicy.act_numpy`) that agree within 1e-5; by default
 (``backend="auto"``) one observation goes through NumPy and a batch through torch.
@@ -32,6 +37,7 @@ __all__ = [
     "BACKENDS",
     "DEFAULT_INPUT_KEYS",
     "GOAL_DIM",
+    "GOAL_DIMS",
     "KEY_DIMS",
     "MLPActor",
     "NormalizedMLPPolicy",
@@ -40,10 +46,13 @@ __all__ = [
     "RandomPolicy",
     "ZeroPolicy",
     "average_policies",
+    "key_dims",
 ]
 
 OBS_DIM: int = 61
 GOAL_DIM: int = 7
+#: Goal widths a policy may have: the pose (7) and the pose plus its rotational speed (8, ``goal_rate``).
+GOAL_DIMS: tuple[int, ...] = (7, 8)
 ACT_DIM: int = 20
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numpy")
 
@@ -53,6 +62,13 @@ DEFAULT_INPUT_KEYS: tuple[str, ...] = ("observation", "desired_goal")
 KEY_DIMS: dict[str, int] = {"observation": OBS_DIM, "desired_goal": GOAL_DIM, "achieved_goal": GOAL_DIM}
 #: Which normaliser statistics each key uses (goals share the goal statistics).
 _KEY_STATS: dict[str, str] = {"observation": "o", "desired_goal": "g", "achieved_goal": "g"}
+
+
+def key_dims(goal_dim: int = GOAL_DIM) -> dict[str, int]:
+    """Size of each dict entry an actor with ``goal_dim``-entry goals reads (:data:`KEY_DIMS` for 7)."""
+    if goal_dim not in GOAL_DIMS:
+        raise ValueError(f"goal_dim must be one of {GOAL_DIMS}, got {goal_dim!r}")
+    return {"observation": OBS_DIM, "desired_goal": int(goal_dim), "achieved_goal": int(goal_dim)}
 
 
 @runtime_checkable
@@ -130,7 +146,8 @@ class NormalizedMLPPolicy:
     Args:
         actor: the network.
         o_mean, o_std: observation statistics, shape (61,).
-        g_mean, g_std: goal statistics, shape (7,).
+        g_mean, g_std: goal statistics, shape (7,), or (8,) for a policy that reads the goal's rate
+            (their length is the policy's ``goal_dim``).
         clip_obs: clip of the raw inputs (``inf`` for none).
         clip_range: clip of the normalised inputs (``inf`` for none).
         input_keys: dict entries fed to the actor, in order.
@@ -166,8 +183,12 @@ class NormalizedMLPPolicy:
         self.metadata: dict[str, Any] = dict(metadata or {})
         if self.o_mean.shape != (OBS_DIM,) or self.o_std.shape != (OBS_DIM,):
             raise ValueError(f"o_mean/o_std must have shape ({OBS_DIM},), got {self.o_mean.shape}/{self.o_std.shape}")
-        if self.g_mean.shape != (GOAL_DIM,) or self.g_std.shape != (GOAL_DIM,):
-            raise ValueError(f"g_mean/g_std must have shape ({GOAL_DIM},), got {self.g_mean.shape}/{self.g_std.shape}")
+        if self.g_mean.shape not in [(n,) for n in GOAL_DIMS] or self.g_std.shape != self.g_mean.shape:
+            raise ValueError(
+                f"g_mean/g_std must both have shape (7,) or (8,), got {self.g_mean.shape}/{self.g_std.shape}"
+            )
+        self.goal_dim: int = int(self.g_mean.shape[0])
+        self.key_dims: dict[str, int] = key_dims(self.goal_dim)
         if not (
             np.all(np.isfinite(self.o_std))
             and np.all(self.o_std > 0)
@@ -178,9 +199,9 @@ class NormalizedMLPPolicy:
         unknown = [k for k in self.input_keys if k not in KEY_DIMS]
         if unknown or not self.input_keys:
             raise ValueError(f"input_keys must be a non-empty sequence of {sorted(KEY_DIMS)}, got {self.input_keys}")
-        if sum(KEY_DIMS[k] for k in self.input_keys) != actor.input_dim:
+        if sum(self.key_dims[k] for k in self.input_keys) != actor.input_dim:
             raise ValueError(
-                f"input_keys {self.input_keys} give {sum(KEY_DIMS[k] for k in self.input_keys)} inputs, "
+                f"input_keys {self.input_keys} give {sum(self.key_dims[k] for k in self.input_keys)} inputs, "
                 f"actor takes {actor.input_dim}"
             )
         if actor.action_dim != ACT_DIM:
@@ -212,11 +233,13 @@ class NormalizedMLPPolicy:
             parts = [np.asarray(obs[k], dtype=np.float64) for k in self.input_keys]
         except KeyError as exc:
             raise ValueError(f"observation dict lacks {exc.args[0]!r}; needs {self.input_keys}") from None
-        for key, part in zip(self.input_keys, parts):
-            if part.shape[-1:] != (KEY_DIMS[key],) or part.ndim > 2:
-                raise ValueError(
-                    f"obs[{key!r}] must have shape ({KEY_DIMS[key]},) or (N, {KEY_DIMS[key]}), got {part.shape}"
-                )
+        for i, (key, part) in enumerate(zip(self.input_keys, parts)):
+            n = self.key_dims[key]
+            if key != "observation" and part.ndim in (1, 2) and part.shape[-1] in GOAL_DIMS and part.shape[-1] > n:
+                parts[i] = part = part[..., :n]  # a longer goal layout starts with this one (the module docstring)
+            if part.shape[-1:] != (n,) or part.ndim > 2:
+                hint = " (this policy reads the goal's rate: make the env with goal_rate=True)" if n == 8 else ""
+                raise ValueError(f"obs[{key!r}] must have shape ({n},) or (N, {n}), got {part.shape}{hint}")
         x = np.concatenate([p.reshape(-1, p.shape[-1]) for p in parts], axis=1)
         np.clip(x, -self.clip_obs, self.clip_obs, out=x)
         x -= self._in_mean
@@ -313,7 +336,7 @@ class NormalizedMLPPolicy:
         return {
             "type": "mlp",
             "obs_dim": OBS_DIM,
-            "goal_dim": GOAL_DIM,
+            "goal_dim": self.goal_dim,
             "act_dim": ACT_DIM,
             "input_keys": list(self.input_keys),
             "input_dim": self.actor.input_dim,

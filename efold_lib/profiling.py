@@ -130,7 +130,10 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
         timer.cpu["rollout_other"] = train_cpu - sum(timer.cpu[p] for p in timed)
         if validate:
             policy = tr.export_policy(model, venv, cfg)
-            val_env, std_env = make_env(reward=cfg.reward, max_steps=300), make_env(reward="sparse", max_steps=100)
+            val_env, std_env = (
+                make_env(reward=cfg.reward, max_steps=300, goal_rate=True),
+                make_env(reward="sparse", max_steps=100, goal_rate=True),
+            )
             w, c = time.perf_counter(), time.process_time()
             validation_numbers(policy, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed, val_env, std_env)
             timer.wall["validation"], timer.cpu["validation"] = time.perf_counter() - w, time.process_time() - c

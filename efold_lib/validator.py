@@ -62,8 +62,8 @@ def validate_policy_dir(
     from efold_lib.policies import load_policy_dir
 
     if "val" not in _ENVS:
-        _ENVS["val"] = make_env(reward=reward, max_steps=300)
-        _ENVS["std"] = make_env(reward="sparse", max_steps=100)
+        _ENVS["val"] = make_env(reward=reward, max_steps=300, goal_rate=True)
+        _ENVS["std"] = make_env(reward="sparse", max_steps=100, goal_rate=True)
     policy = load_policy_dir(policy_dir, backend="numpy")
     return validation_numbers(policy, val_trials, val_standard_episodes, val_seed, _ENVS["val"], _ENVS["std"])
 

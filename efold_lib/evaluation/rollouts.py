@@ -88,7 +88,7 @@ def sequential_validation(
 ) -> ValidationResult:
     """The paper's validation protocol (see module docstring); trial ``i`` uses seed ``seed + i``."""
     own = env is None
-    env = env or make_env(reward=reward, max_steps=n_goals * hold_steps)
+    env = env or make_env(reward=reward, max_steps=n_goals * hold_steps, goal_rate=True)
     errors = np.full((n_trials, n_goals), np.nan)
     drops = diverged = steps = 0
     try:
@@ -129,7 +129,7 @@ def standard_episodes(
 ) -> StandardResult:
     """Upstream's standard single-goal episodes, episode ``i`` seeded ``seed + i`` (same draws as RotateZ-v1)."""
     own = env is None
-    env = env or make_env(reward="sparse", max_steps=max_steps)
+    env = env or make_env(reward="sparse", max_steps=max_steps, goal_rate=True)
     successes = drops = steps = 0
     finals: list[float] = []
     dropped: list[bool] = []
@@ -210,7 +210,7 @@ def rollout(
     ``render_every > 0`` keeps a frame every that many steps (needs an OpenGL context, e.g. ``MUJOCO_GL=egl``).
     """
     own = env is None
-    env = env or make_env(reward=reward, max_steps=None)
+    env = env or make_env(reward=reward, max_steps=None, goal_rate=True)
     rec: dict[str, list[Any]] = {k: [] for k in ("goal", "angle", "rotation_error", "actions", "rewards")}
     frames: list[np.ndarray] = []
     info: dict[str, Any] = {}

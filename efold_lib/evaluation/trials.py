@@ -208,7 +208,7 @@ class EnvCache:
     def get(self, kind: str) -> EfoldBlockEnv:
         if kind not in self.envs:
             reward, max_steps = _ENV_SETTINGS[kind]
-            self.envs[kind] = make_env(reward=reward, max_steps=max_steps)
+            self.envs[kind] = make_env(reward=reward, max_steps=max_steps, goal_rate=True)
         return self.envs[kind]
 
     def close(self) -> None:

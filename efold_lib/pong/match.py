@@ -137,7 +137,7 @@ def play_game(
         if env is None:
             from efold_lib.env import make_env
 
-            env, own_env = make_env(reward="dense", max_steps=None), True
+            env, own_env = make_env(reward="dense", max_steps=None, goal_rate=True), True
         loop = TeleopLoop(policy, source, env=env, seed=seed, initial_angle=js.center, keep_actions=True)
     else:
         source.reset()
@@ -243,7 +243,7 @@ def play_games(
     if control == "telemanipulated":
         from efold_lib.env import make_env
 
-        env = make_env(reward="dense", max_steps=None)
+        env = make_env(reward="dense", max_steps=None, goal_rate=True)
     rows = []
     try:
         for i in range(games):

@@ -109,7 +109,9 @@ class SimulatedImu:
     docstring and integrated. The reading's angle is the integrated estimate at the last sample at or before
     ``t``; it is always ``valid`` (an IMU never loses its target) unless the input is rejected: a NaN/inf
     angle or time, or a time before the previous read, is counted in ``rejected`` and answered with the
-    held value, ``valid=False``.
+    held value, ``valid=False``. ``extra["rate"]`` is the gyro's last sample minus the bias estimate (rad/s): the
+    end effect's rotational speed measured directly, with the gyro's noise, bias and scale error and no delay
+    beyond one sample.
 
     Args:
         spec: error model (:class:`ImuSpec`, default MPU-6050).
@@ -162,6 +164,7 @@ class SimulatedImu:
         self._true_t: float | None = None  # true angle at the last read
         self._k: int = 0  # index of the last sample taken
         self._true_k = 0.0  # true angle at the last sample
+        self._rate = 0.0  # the last gyro sample minus the bias estimate (rad/s)
         self._hold.reset()
 
     def rezero(self, angle: float = 0.0) -> None:
@@ -233,11 +236,17 @@ class SimulatedImu:
             meas = self._measure(omega)
             assert self._estimate is not None
             self._estimate += float(np.sum(meas - self.bias_estimate) * self._dt)
+            self._rate = float(meas[-1] - self.bias_estimate)
             self._k, self._true_k = k_now, float(th[-1])
         self._t, self._true_t = tt, theta
         assert self._estimate is not None
         return self._hold.valid(
-            self._estimate, tt, bias_estimate=self.bias_estimate, bias=self.bias, samples=self.samples
+            self._estimate,
+            tt,
+            bias_estimate=self.bias_estimate,
+            bias=self.bias,
+            samples=self.samples,
+            rate=self._rate,
         )
 
     def __repr__(self) -> str:

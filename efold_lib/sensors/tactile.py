@@ -114,7 +114,7 @@ def touch_rollout(policy: Any = None, n_steps: int = 50, seed: int = 0, threshol
             r = touch_reading(env, threshold_n)
             force[k] = [r.force[g] for g in TOUCH_GROUPS]
             touching[k] = [r.touching[g] for g in TOUCH_GROUPS]
-            yaw[k] = float(quat_yaw(obs["achieved_goal"][3:]))
+            yaw[k] = float(quat_yaw(obs["achieved_goal"][3:7]))
             if terminated or truncated:
                 force, touching, yaw = force[: k + 1], touching[: k + 1], yaw[: k + 1]
                 break

@@ -244,7 +244,7 @@ class TeleopLoop:
         if env is None:
             from efold_lib.env import make_env
 
-            env = make_env(reward="dense", max_steps=None)
+            env = make_env(reward="dense", max_steps=None, goal_rate=True)
             self._own_env = True
         else:
             self._own_env = False
@@ -348,7 +348,13 @@ class TeleopLoop:
         cmd: Command = self.source.read(t)
         sensor_ms = 1000.0 * (clock.now() - t0)
         out = self.safety.update(
-            cmd.value, t, self.block_angle, fresh=cmd.fresh, stale=cmd.stale, source=cmd.source if cmd.source else None
+            cmd.value,
+            t,
+            self.block_angle,
+            fresh=cmd.fresh,
+            stale=cmd.stale,
+            source=cmd.source if cmd.source else None,
+            rate=cmd.extra.get("rate"),
         )
         events += out.events
         dropped = diverged = tipped = False
@@ -356,7 +362,10 @@ class TeleopLoop:
         if out.estop:
             saturation = math.nan
         else:
-            obs = self.env.set_goal(out.goal)
+            if getattr(self.env, "goal_rate", False):  # the goal's rate is a goal entry: the safety layer's estimate
+                obs = self.env.set_goal(out.goal, rate=out.rate)
+            else:
+                obs = self.env.set_goal(out.goal)
             action = np.asarray(self.policy.act(obs), dtype=np.float64)
             obs, _, _terminated, _, info = self.env.step(action)
             self.obs = obs

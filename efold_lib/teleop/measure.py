@@ -189,7 +189,7 @@ def table_iv(
                 raise
             missing[name] = str(exc).splitlines()[0]
 
-    env = make_env(reward="dense", max_steps=None)
+    env = make_env(reward="dense", max_steps=None, goal_rate=True)
     cells: dict[str, Any] = {}
     traces: dict[str, Any] = {}
     t_start = time.perf_counter()

@@ -24,6 +24,13 @@ refuses discontinuous or non-finite ones), for one z angle:
   side the operator went (a reference governor: the policy chases a carrot that moves ahead of the block instead of
   a goal far away). A goal nearly pi away is ambiguous to a policy that sees it as a quaternion: it may turn the
   long way round or stall between the two ways. Applied before the rate limit, off in HOLD and after an e-stop;
+* **goal rate** (:attr:`SafetyOutput.rate`, the eighth goal entry of a policy trained with ``goal_rate``): the
+  rotational speed (rad/s) of the goal sent. While the goal follows the command it is the sensor's own rate when
+  the source measures one (an IMU's gyro, passed as ``rate``), else the least-squares slope of the last
+  ``lead_window`` fresh commands: a causal filter whose estimate is ``(lead_window - 1) / 2`` command periods old
+  (1.5 steps, 60 ms, for the default 4 commands at 25 Hz). While the rate limit, the bumpless blend or the leash
+  shape the goal, it is the goal's own change over the step; 0 in HOLD and after an e-stop. Always within
+  ``max_rate``;
 * **emergency stop**: :meth:`SafetyLayer.estop` freezes the goal at the block's angle and
   latches; every later :meth:`SafetyLayer.update` reports ``estop`` until :meth:`SafetyLayer.reset`.
 
@@ -146,6 +153,8 @@ class SafetyOutput:
     """The command prediction's offset in this goal (rad; 0 when ``lead_s`` is 0 or the prediction is off)."""
     leashed: bool = False
     """The goal leash held this step's goal back toward the block."""
+    rate: float = 0.0
+    """The goal's rotational speed (rad/s; see the module docstring's *goal rate*)."""
 
 
 class SafetyLayer:
@@ -241,11 +250,13 @@ class SafetyLayer:
         fresh: bool = True,
         stale: bool = False,
         source: str | None = None,
+        rate: Any = None,
     ) -> SafetyOutput:
         """One control step: the command ``raw`` from ``source`` at time ``t`` (s), the block at ``block_angle`` (rad).
 
         ``fresh``: ``raw`` is a new measurement (not a held value); ``stale``: the source itself says its data is
-        too old. Returns the goal to send and what happened.
+        too old; ``rate``: the command's rotational speed (rad/s) when the sensor measures it (a gyro), else
+        ``None`` (a non-finite one counts as ``None``). Returns the goal to send and what happened.
         """
         cfg = self.config
         ev: list[str] = []
@@ -305,13 +316,14 @@ class SafetyLayer:
             step = min(abs(self._offset), self._offset_rate)
             self._offset -= math.copysign(step, self._offset)
         lead = 0.0
-        if cfg.lead_s > 0:
-            if is_fresh:
-                self._recent.append((t, cmd))
-            if self._offset:  # blending in: no prediction until the goal has joined the command
-                self._recent.clear()
-            elif len(self._recent) >= 2:
-                lead = max(-cfg.max_lead, min(cfg.max_lead, self._velocity() * cfg.lead_s))
+        if is_fresh:
+            self._recent.append((t, cmd))
+        if self._offset:  # blending in: no prediction until the goal has joined the command
+            self._recent.clear()
+        velocity = self._velocity() if len(self._recent) >= 2 else 0.0
+        measured, _ = validate_command(rate, math.inf)
+        if cfg.lead_s > 0 and len(self._recent) >= 2:
+            lead = max(-cfg.max_lead, min(cfg.max_lead, velocity * cfg.lead_s))
         target = cmd + self._offset + lead
         leashed = False
         if cfg.leash > 0:
@@ -326,8 +338,25 @@ class SafetyLayer:
             delta = math.copysign(cfg.max_step, delta)
             self.limited_steps += 1
         self.goal += delta
+        if limited or leashed or self._offset:
+            goal_rate = delta / cfg.dt  # the layer shapes the goal: its own motion
+        else:
+            goal_rate = measured if measured is not None and is_fresh else velocity
+        if cfg.max_rate is not None:
+            goal_rate = max(-float(cfg.max_rate), min(float(cfg.max_rate), goal_rate))
         return SafetyOutput(
-            self.goal, raw, cmd if is_fresh else None, False, False, rejected, reason, limited, ev, lead, leashed
+            self.goal,
+            raw,
+            cmd if is_fresh else None,
+            False,
+            False,
+            rejected,
+            reason,
+            limited,
+            ev,
+            lead,
+            leashed,
+            goal_rate,
         )
 
     def _velocity(self) -> float:

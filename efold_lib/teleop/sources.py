@@ -175,7 +175,7 @@ class SensorSource:
             float(t),
             self.name,
             finite_number(true),
-            {"reading": r, "reason": r.extra.get("reason")},
+            {"reading": r, "reason": r.extra.get("reason"), "rate": r.extra.get("rate") if fresh else None},
         )
 
     def reset(self) -> None:
@@ -205,7 +205,12 @@ class DeviceSource:
             float(t),
             self.name,
             None,
-            {"reading": r, "reason": r.extra.get("reason"), "device_t": r.timestamp},
+            {
+                "reading": r,
+                "reason": r.extra.get("reason"),
+                "device_t": r.timestamp,
+                "rate": r.extra.get("rate") if fresh else None,
+            },
         )
 
     def reset(self) -> None:

@@ -20,7 +20,13 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
     """The training environment: EfoldBlockEnv + curriculum, in a normalising VecEnv."""
 
     def thunk() -> gymnasium.Env:
-        env = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, terminate_on_drop=False, **reward_kwargs(cfg))
+        env = make_env(
+            reward=cfg.reward,
+            max_steps=cfg.episode_steps,
+            terminate_on_drop=False,
+            goal_rate=cfg.goal_rate,
+            **reward_kwargs(cfg),
+        )
         return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction)
 
     if cfg.n_envs > 1:

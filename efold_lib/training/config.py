@@ -132,6 +132,15 @@ class TrainConfig:
     """Maximum goal speed of the human-like generator (rad/s; ``train --human-max-speed``). The default 2.0 is below
     the fastest sinusoid of the metrics protocol, ``alpha * omega * 25 Hz`` = 2.5 rad/s at (1 rad, 0.1 rad/step), so a
     policy trained at 2.0 never saw a goal that fast; 3.0 covers every protocol condition."""
+    goal_rate: bool = False
+    """Give the policy the end effect's rotational speed: the goals get an eighth entry, the goal's rate and the
+    block's own (rad/s; :class:`efold_lib.env.EfoldBlockEnv` ``goal_rate``). HER relabels it with the block's rate,
+    so relabelled goals stay consistent. ``False`` (every run before this field) keeps upstream's 7-entry goals."""
+    init_from: str = ""
+    """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
+    ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
+    no checkpoint of its own. A ``goal_rate`` run started from a 7-entry run gets zero input weights for the rate, so
+    it begins acting as its parent does (:func:`efold_lib.training.warmstart.warm_start`)."""
     eval_every: int = 1
     """Run the validation every this many epochs (the paper: 1)."""
     val_trials: int = 50
@@ -238,9 +247,11 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
-        for name in ("compile", "async_validation"):
+        for name in ("compile", "async_validation", "goal_rate"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.init_from, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*|", self.init_from):
+            raise ValueError(f"init_from must be a run name of data/checkpoints/ (or empty), got {self.init_from!r}")
         if not isinstance(self.recipe, str) or not re.fullmatch(r"[a-z0-9][a-z0-9._-]*|", self.recipe):
             raise ValueError(
                 f"recipe must be a lower-case name of letters, digits, '.', '_' or '-', got {self.recipe!r}"

@@ -137,12 +137,23 @@ def train(  # noqa: C901 - one loop: stages, epochs, validation and its two path
             f"resumed {run_dir} at epoch {state['epoch']} ({state['env_steps']} env steps) from {payload['path']}"
             f"; replay buffer: {f'{kept} transitions restored' if kept else 'empty'}"
         )
+    elif cfg.init_from:
+        from efold_lib.paths import DATA_DIR
+        from efold_lib.training.checkpoints import read_checkpoint
+        from efold_lib.training.warmstart import warm_start
+
+        parent = DATA_DIR / "checkpoints" / cfg.init_from / "checkpoint.pt"
+        if not parent.exists():
+            raise FileNotFoundError(f"init_from: {parent} not found")
+        done = warm_start(model, venv, read_checkpoint(parent), cfg)
+        state["init_from"] = {"run": cfg.init_from, **done}
+        print(f"started {run_dir} from {parent} (widened: {', '.join(done['widened']) or 'nothing'})")
     state["stages"] = int(state.get("stages", 0)) + 1
     rows = _read_progress(run_dir / PROGRESS, state["epoch"])
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
-    val_env = make_env(reward=cfg.reward, max_steps=300)
-    std_env = make_env(reward="sparse", max_steps=100)
+    val_env = make_env(reward=cfg.reward, max_steps=300, goal_rate=True)
+    std_env = make_env(reward="sparse", max_steps=100, goal_rate=True)
     validator = (
         AsyncValidator(cfg.reward, cfg.val_trials, cfg.val_standard_episodes, cfg.val_seed)
         if cfg.async_validation

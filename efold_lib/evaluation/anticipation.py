@@ -1,0 +1,247 @@
+"""The anticipation comparison: policies that trail the operator, lead them, or see where they are going.
+
+One run (:func:`compare`) measures each policy on
+
+* the paper's Table II (sinusoids) and Table III (1 rad steps), with :func:`~efold_lib.evaluation.protocols.
+  sinusoid_protocol` and :func:`~efold_lib.evaluation.protocols.step_protocol`;
+* large steps of 2 and 3 rad (:func:`~efold_lib.evaluation.speed.block_speed`: 5 % settling, turn speed);
+* the motion suite of :mod:`efold_lib.goal_moves` (chirp, triangle, fast swings with holds, steps across the +-pi
+  seam): wrapped MSE, the best-fit delay of the block behind the goal (:func:`delay_steps`), saturation, drops;
+
+and checks the targets of an anticipating policy against the reference policies (:func:`targets`).
+
+A policy is given by name or path, or as ``NAME+leadS``: policy ``NAME`` behind the lead predictor
+(:class:`LeadPolicy`) with a lead of ``S`` seconds, the teleoperation safety layer's command prediction applied to
+the goal the policy sees.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from typing import Any
+
+import numpy as np
+
+from efold_lib.common import DT, finite_or_none
+from efold_lib.env import quat_yaw, z_quat
+from efold_lib.evaluation.protocols import sinusoid_protocol, step_protocol
+from efold_lib.evaluation.rollouts import rollout
+from efold_lib.evaluation.speed import block_speed
+from efold_lib.evaluation.trials import resolve_policy
+from efold_lib.goal_moves import MOTIONS, motion
+from efold_lib.metrics import saturation_pct, wrap_angle
+
+MAX_LEAD: float = 0.5
+"""Largest lead (rad) the lead predictor adds, as the teleoperation safety layer's ``max_lead``."""
+ANTICIPATE_SEED: int = 70_000
+"""First seed of the motion suite's trials (apart from the tables' and the speed test's)."""
+
+
+class LeadPolicy:
+    """``policy`` shown a goal that leads the real one by ``lead_s`` seconds along the goal's rate.
+
+    It reads the goal's rate from the eighth goal entry (an env made with ``goal_rate=True``: the causal backward
+    difference of the goal, or a gyro's rate), turns the goal quaternion by ``clip(lead_s * rate, +-max_lead)`` and
+    passes the 7 pose entries on. This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``)
+    with a one-step slope, a hand-tuned lead per policy; stateless, so trials cannot leak into each other.
+    """
+
+    def __init__(self, policy: Any, lead_s: float, max_lead: float = MAX_LEAD, name: str | None = None) -> None:
+        if not (math.isfinite(lead_s) and lead_s >= 0 and math.isfinite(max_lead) and max_lead >= 0):
+            raise ValueError(f"lead_s and max_lead must be finite and >= 0, got {lead_s!r}, {max_lead!r}")
+        self.policy = resolve_policy(policy)
+        self.lead_s, self.max_lead = float(lead_s), float(max_lead)
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}"
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        goal = np.asarray(obs["desired_goal"], dtype=np.float64)
+        if goal.shape[-1] != 8:
+            raise ValueError("LeadPolicy reads the goal's rate: make the env with goal_rate=True")
+        lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
+        shown = goal[..., :7].copy()
+        shown[..., 3:7] = z_quat(quat_yaw(goal[..., 3:7]) + lead)
+        return self.policy.act({**obs, "desired_goal": shown})
+
+
+def policy_from_spec(spec: Any) -> Any:
+    """A policy object from a name, a path, an object, or ``NAME+leadS`` (:class:`LeadPolicy`)."""
+    if isinstance(spec, str):
+        m = re.fullmatch(r"(.+)\+lead([0-9.]+)", spec)
+        if m:
+            return LeadPolicy(m.group(1), float(m.group(2)), name=spec)
+    return resolve_policy(spec)
+
+
+def delay_steps(angle: Any, goal: Any, max_lag: int = 25) -> float:
+    """The delay (steps, positive = the block behind the goal) that best aligns the block's angle with the goal:
+    ``argmin_k mean(wrap(angle[t] - goal[t - k])^2)`` over ``k`` in ``[-max_lag, max_lag]``, refined to a fraction
+    of a step by a parabola through the minimum and its neighbours. Both records are rad, one value per step."""
+    a, g = np.asarray(angle, dtype=float), np.asarray(goal, dtype=float)
+    if a.shape != g.shape or a.ndim != 1 or a.size < 4 * max_lag:
+        raise ValueError(f"angle and goal must be 1-d records of one length >= {4 * max_lag}")
+    lags = np.arange(-max_lag, max_lag + 1)
+    n = a.size
+    cost = np.array(
+        [np.mean(wrap_angle(a[max(0, k) : n + min(0, k)] - g[max(0, -k) : n - max(0, k)]) ** 2) for k in lags]
+    )
+    i = int(np.argmin(cost))
+    if 0 < i < lags.size - 1:
+        c0, c1, c2 = cost[i - 1], cost[i], cost[i + 1]
+        den = c0 - 2 * c1 + c2
+        return float(lags[i] + (0.5 * (c0 - c2) / den if den > 0 else 0.0))
+    return float(lags[i])
+
+
+def motion_trial(policy: Any, name: str, seed: int, steps: int = 300) -> dict[str, Any]:
+    """One trial of motion ``name``: the block starts at the goal's first angle; wrapped MSE (rad^2), delay
+    (steps), saturation (%) and whether the block dropped."""
+    goal = motion(name, seed)
+    r = rollout(policy, goal, steps, reward="sparse", seed=seed, initial_angle=float(goal(0)))
+    row: dict[str, Any] = {"seed": int(seed), "steps": r.steps, "dropped": bool(r.dropped or r.diverged)}
+    if r.steps == steps and not row["dropped"]:
+        row["mse"] = float(np.mean(wrap_angle(r.angle - r.goal) ** 2))
+        row["delay_steps"] = delay_steps(r.angle, r.goal) if name != "seam" else None
+        row["saturation_pct"] = float(saturation_pct(r.actions))
+    return row
+
+
+def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return finite_or_none(float(np.mean(vals))) if vals else None
+
+
+def motion_suite(policy: Any, trials: int = 5, seed: int = ANTICIPATE_SEED, steps: int = 300) -> dict[str, Any]:
+    """:func:`motion_trial` for every motion of :data:`MOTIONS`, ``trials`` seeds each; means over the trials."""
+    pol = policy_from_spec(policy)
+    out: dict[str, Any] = {}
+    for name in MOTIONS:
+        rows = [motion_trial(pol, name, seed + i, steps) for i in range(trials)]
+        ok = [r for r in rows if not r["dropped"]]
+        out[name] = {
+            "mse": _mean(ok, "mse"),
+            "delay_steps": _mean(ok, "delay_steps"),
+            "saturation_pct": _mean(ok, "saturation_pct"),
+            "drops": len(rows) - len(ok),
+            "rows": rows,
+        }
+    return out
+
+
+def compare(
+    policies: list[str],
+    table_trials: int = 20,
+    step_trials: int = 50,
+    speed_trials: int = 10,
+    motion_trials: int = 5,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Every measurement of the module docstring for each policy spec; a JSON-ready dict (units in the keys)."""
+    out: dict[str, Any] = {
+        "policies": list(policies),
+        "table_trials": table_trials,
+        "step_trials": step_trials,
+        "speed_trials": speed_trials,
+        "motion_trials": motion_trials,
+        "motions": dict(MOTIONS),
+        "dt_s": DT,
+        "results": {},
+    }
+    for spec in policies:
+        t0 = time.perf_counter()
+        pol = policy_from_spec(spec)
+        sin = sinusoid_protocol(pol, trials=table_trials, progress=progress).to_json()
+        stp = step_protocol(pol, trials=step_trials, progress=progress).to_json()
+        stp.pop("per_trial", None)
+        for c in sin["conditions"]:
+            c.pop("per_trial", None)
+        speed = block_speed(pol, trials=speed_trials)
+        for amp in speed["amplitudes"].values():
+            s = [r.get("settling_steps") for r in amp["rows"]]
+            amp["settling_steps_max"] = None if any(x is None for x in s) else max(s)
+            amp["all_settled"] = all(x is not None for x in s)
+        out["results"][spec] = {
+            "table2": sin["conditions"],
+            "table3": stp,
+            "large_steps": speed["amplitudes"],
+            "motions": motion_suite(pol, motion_trials),
+            "wall_s": round(time.perf_counter() - t0, 1),
+        }
+    return out
+
+
+def targets(result: dict[str, Any], candidate: str, authors: str, best: str) -> dict[str, Any]:
+    """The anticipation targets for ``candidate``, each ``{"value", "target", "met"}``: Table II latency within one
+    step, MSE at most half of ``authors``' and saturation at most 5 % in every cell; Table III settling and
+    overshoot no worse than ``best``'s; every large step settled, 2 rad within 18 steps and 3 rad within 25."""
+    res = result["results"]
+    c, a, b = res[candidate], res[authors], res[best]
+    cells = list(zip(c["table2"], a["table2"]))
+    lat = [abs(x["latency_steps"]["mean"]) for x, _ in cells]
+    ratio = [x["mse"]["mean"] / y["mse"]["mean"] for x, y in cells]
+    sat = [x["saturation_pct"]["mean"] for x, _ in cells]
+    out = {
+        "table2_abs_latency_steps_max": {"value": max(lat), "target": "<= 1", "met": max(lat) <= 1.0},
+        "table2_mse_over_authors_max": {"value": max(ratio), "target": "<= 0.5", "met": max(ratio) <= 0.5},
+        "table2_saturation_pct_max": {"value": max(sat), "target": "<= 5", "met": max(sat) <= 5.0},
+    }
+    for key in ("tst_steps", "overshoot_pct"):
+        v, ref = c["table3"][key]["mean"], b["table3"][key]["mean"]
+        out[f"table3_{key}"] = {"value": v, "target": f"<= best's {ref:.3g}", "met": abs(v) <= abs(ref)}
+    for amp, limit in (("2", 18), ("3", 25)):
+        s = c["large_steps"][amp]
+        worst = s["settling_steps_max"]
+        out[f"step_{amp}rad_settling_max_steps"] = {
+            "value": worst,
+            "target": f"all settle, <= {limit}",
+            "met": bool(s["all_settled"] and worst is not None and worst <= limit),
+        }
+    return out
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The comparison as Markdown tables (one row per policy)."""
+    specs = result["policies"]
+    lines = [
+        "| policy | "
+        + " | ".join(
+            f"II a={c['alpha']:g} w={c['omega']:g}: MSE / L / sat" for c in result["results"][specs[0]]["table2"]
+        )
+        + " |",
+        "|---|" + "---|" * len(result["results"][specs[0]]["table2"]),
+    ]
+    for s in specs:
+        cells = [
+            f"{c['mse']['mean']:.4f} / {c['latency_steps']['mean']:+.2f} / {c['saturation_pct']['mean']:.1f}"
+            for c in result["results"][s]["table2"]
+        ]
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "| policy | III tst (steps) | III overshoot % | 2 rad settle mean / max | 3 rad settle mean / max | "
+        + " | ".join(f"{m}: MSE / delay" for m in MOTIONS)
+        + " |",
+        "|---|---|---|---|---|" + "---|" * len(MOTIONS),
+    ]
+    for s in specs:
+        r = result["results"][s]
+        big = []
+        for amp in ("2", "3"):
+            x = r["large_steps"][amp]
+            mean = "-" if x["settling_steps_mean"] is None else f"{x['settling_steps_mean']:.1f}"
+            big.append(f"{mean} / {'-' if x['settling_steps_max'] is None else x['settling_steps_max']}")
+        mot = []
+        for m in MOTIONS:
+            x = r["motions"][m]
+            d = "-" if x["delay_steps"] is None else f"{x['delay_steps']:+.1f}"
+            mse = "-" if x["mse"] is None else f"{x['mse']:.4f}"
+            mot.append(f"{mse} / {d}" + (f" ({x['drops']} drops)" if x["drops"] else ""))
+        lines.append(
+            f"| {s} | {r['table3']['tst_steps']['mean']:.1f} | {r['table3']['overshoot_pct']['mean']:.1f} | "
+            + " | ".join(big)
+            + " | "
+            + " | ".join(mot)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
