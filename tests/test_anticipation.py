@@ -182,3 +182,120 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe("efold-anticipate", 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
+
+
+def test_the_safety_layer_sends_the_goals_rate():
+    from efold_lib.teleop.safety import SafetyLayer
+
+    v = 1.2  # rad/s, a ramp the layer passes through
+    s = SafetyLayer(max_rate=3.0, blend_s=0.0)
+    outs = [s.update(v * k * DT, k * DT, 0.0) for k in range(12)]
+    assert outs[0].rate == 0.0  # one command: no slope yet
+    assert all(o.rate == pytest.approx(v) for o in outs[2:])  # least squares through the last 4 commands
+    # a measured rate (a gyro) is sent as it is while the goal follows the command
+    assert s.update(v * 12 * DT, 12 * DT, 0.0, rate=0.7).rate == pytest.approx(0.7)
+    assert s.update(v * 13 * DT, 13 * DT, 0.0, rate=float("nan")).rate == pytest.approx(v)  # bad rate: the slope
+    # the rate limit shapes the goal: the rate is the goal's own motion, never above max_rate
+    jump = s.update(2.0, 14 * DT, 0.0, rate=40.0)
+    assert jump.limited and jump.rate == pytest.approx(3.0)
+    # HOLD (stale data) and e-stop send 0
+    assert s.update(2.0, 15 * DT, 0.0, stale=True).rate == 0.0
+    s.estop(0.0)
+    assert s.update(2.0, 16 * DT, 0.0).rate == 0.0
+
+
+def test_the_imu_reports_its_gyro_rate_and_the_loop_passes_it_to_the_env():
+    from efold_lib.sensors.imu import SimulatedImu, ideal_spec
+    from efold_lib.teleop.loop import TeleopLoop
+    from efold_lib.teleop.sources import SensorSource
+
+    imu = SimulatedImu(ideal_spec(), seed=0)
+    rates = [imu.read(1.5 * k * DT, k * DT).extra["rate"] for k in range(10)]
+    assert rates[0] == 0.0 and rates[-1] == pytest.approx(1.5, rel=1e-6)
+
+    class Ramp:
+        def angle(self, t: float) -> float:
+            return 1.5 * t
+
+    env = make_env("dense", max_steps=None, goal_rate=True)
+    loop = TeleopLoop(_rate_policy(), SensorSource(SimulatedImu(ideal_spec(), seed=0), Ramp()), env=env, seed=0)
+    loop.reset(seed=0, initial_angle=0.0)
+    sent = []
+    for _ in range(20):
+        loop.step()
+        sent.append(loop.obs["desired_goal"][7])
+    assert loop.obs["desired_goal"].shape == (8,)
+    assert sent[3] != pytest.approx(1.5, rel=1e-3)  # the first 0.5 s blend in from the block: the goal's own motion
+    assert sent[-1] == pytest.approx(1.5, rel=1e-3)  # then the gyro's rate
+    env.close()
+
+
+def test_lead_policy_and_delay():
+    from efold_lib.evaluation.anticipation import LeadPolicy, delay_steps, policy_from_spec
+
+    g = np.sin(0.1 * np.arange(300))
+    for lag in (0, 3, -2):
+        assert delay_steps(np.sin(0.1 * (np.arange(300) - lag)), g) == pytest.approx(lag, abs=0.05)
+    assert delay_steps(np.sin(0.1 * (np.arange(300) - 2.5)), g) == pytest.approx(2.5, abs=0.1)
+    with pytest.raises(ValueError):
+        delay_steps(g[:50], g[:50])
+
+    seen = []
+    inner = type("Inner", (), {"act": lambda self, obs: seen.append(obs["desired_goal"]) or np.zeros(20)})()
+    lead = LeadPolicy(inner, 0.2, max_lead=0.5)
+    env = make_env("sparse", goal_rate=True)
+    env.reset(seed=0)
+    obs = env.set_goal(1.0, rate=2.0)
+    lead.act(obs)
+    assert seen[-1].shape == (7,) and float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 + 0.4)
+    lead.act(env.set_goal(1.0, rate=-10.0))
+    assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 - 0.5)  # capped at max_lead
+    with pytest.raises(ValueError, match="goal_rate=True"):
+        lead.act(make_env("sparse").reset(seed=0)[0])
+    assert policy_from_spec("best+lead0.24").name == "best+lead0.24"
+    env.close()
+
+
+def test_the_motion_suite_goals():
+    from efold_lib.goal_moves import MOTIONS, Chirp, Triangle, motion
+
+    tri = Triangle(1.5, 3.0).values(200)
+    assert tri.max() <= 1.5 + 1e-9 and tri.min() >= -1.5 - 1e-9
+    assert np.abs(np.diff(tri)).max() == pytest.approx(3.0 * DT)
+    ch = Chirp(0.6, 0.03, 0.2, 300).values(400)
+    assert np.abs(np.diff(ch)).max() <= 0.6 * 0.2 + 1e-9 and np.abs(ch).max() <= 0.6
+    swings = motion("swings", 1).values(300)
+    assert np.abs(np.diff(swings)).max() <= 5.0 * DT + 1e-9 and np.ptp(swings) > 2.0
+    seam = motion("seam", 2).values(360)
+    jumps = np.diff(seam)[np.abs(np.diff(seam)) > 0]
+    assert len(jumps) == 5 and np.all(np.abs(jumps[1:]) >= 0.9) and np.all(np.abs(jumps[1:]) <= 1.5)
+    wrapped = np.pi - np.mod(np.pi - seam[61:], 2 * np.pi)
+    assert np.all(np.abs(wrapped) > np.pi - 0.8)  # every held goal after the first sits near the seam
+    assert set(MOTIONS) == {"chirp", "triangle", "swings", "seam"}
+    with pytest.raises(ValueError, match="unknown motion"):
+        motion("wiggle", 0)
+
+
+def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path, capsys):
+    from efold_lib.cli import main
+
+    assert main(["anticipation", "--policies", "best", "no-such-policy", "--out", str(tmp_path)]) == 2
+    assert main(["anticipation", "--policies", "best", "--candidate", "best", "--out", str(tmp_path)]) == 2
+    assert main(["anticipation", "--policies", "best", "efold-authors", "--table-trials", "0"]) == 2
+    assert "must include 'efold-authors'" in capsys.readouterr().err
+    args = ["--table-trials", "1", "--step-trials", "1", "--speed-trials", "1", "--motion-trials", "1"]
+    specs = ["best", "best+lead0.24", "efold-authors"]
+    rc = main(["anticipation", "--policies", *specs, "--candidate", "best+lead0.24", "--out", str(tmp_path), *args])
+    assert rc == 0
+    res = json.loads((tmp_path / "anticipation.json").read_text())
+    assert list(res["results"]) == specs and res["targets"]["candidate"] == "best+lead0.24"
+    for spec in specs:
+        r = res["results"][spec]
+        assert len(r["table2"]) == 4 and set(r["large_steps"]) == {"2", "3"}
+        assert set(r["motions"]) == {"chirp", "triangle", "swings", "seam"}
+        assert all(c["mse"]["mean"] > 0 for c in r["table2"])
+    # the lead predictor shortens the block's lag on Table II (it leads the goal along its rate)
+    lag = {s: np.mean([c["latency_steps"]["mean"] for c in res["results"][s]["table2"]]) for s in specs}
+    assert lag["best+lead0.24"] > lag["best"]
+    assert isinstance(res["targets"]["table2_abs_latency_steps_max"]["met"], bool)
+    assert "Targets for `best+lead0.24`" in (tmp_path / "anticipation.md").read_text()

@@ -9,6 +9,7 @@
     track [GOALS.csv | --goals GOALS.csv] --policy NAME_OR_PATH [--initial-angle A]
           [--seed S] [--json OUT|-] [--plot OUT.png] [--trace]
     tables [--policies NAME ...] [--out DIR] [--trials N] [--workers W] [--from-json]
+    anticipation [--policies SPEC ...] [--candidate SPEC] [--out DIR] [--table-trials N] [--step-trials N]
 
 Bad input exits with status 2 and one line (:class:`efold_lib.cli.CliError`).
 """
@@ -200,6 +201,52 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_anticipation(args: argparse.Namespace) -> int:
+    from efold_lib.common import write_json
+    from efold_lib.evaluation.anticipation import compare, markdown, policy_from_spec, targets
+
+    for spec in args.policies:
+        try:
+            policy_from_spec(spec)
+        except (ValueError, OSError, TypeError) as exc:
+            raise CliError(f"policy {spec!r}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    if args.candidate not in args.policies:
+        raise CliError(f"--candidate {args.candidate!r} must be one of --policies")
+    for ref in ("efold-authors", "best"):
+        if ref not in args.policies:
+            raise CliError(f"--policies must include {ref!r} (the targets compare against it)")
+    counts = {
+        k: int_arg(getattr(args, k), "--" + k.replace("_", "-"), 1)
+        for k in ("table_trials", "step_trials", "speed_trials", "motion_trials")
+    }
+    result = compare(list(args.policies), progress=not args.no_progress, **counts)
+    result["targets"] = {"candidate": args.candidate, **targets(result, args.candidate, "efold-authors", "best")}
+    result["machine"] = machine_info()
+    result["command"] = "python -m efold_lib anticipation " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in counts.items()
+    )
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(result, out / "anticipation.json")
+        rows = [
+            f"| {k} | {v['value']} | {v['target']} | {'met' if v['met'] else 'not met'} |"
+            for k, v in result["targets"].items()
+            if isinstance(v, dict)
+        ]
+        text = (
+            f"# Anticipation comparison\n\n`{result['command']}`\n\n{markdown(result)}\n"
+            f"Targets for `{args.candidate}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
+            + "\n".join(rows)
+            + "\n"
+        )
+        (out / "anticipation.md").write_text(text)
+    except OSError as exc:
+        raise CliError(f"cannot write to {out}: {exc.strerror or exc}") from None
+    print(out / "anticipation.json")
+    return 0
+
+
 def _engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
@@ -289,3 +336,24 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--from-json", action="store_true", help="only re-render tables.md from the JSONs in --out")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_tables)
+
+    a = sub.add_parser(
+        "anticipation",
+        help="compare policies on Tables II-III, 2 and 3 rad steps and the motion suite; check the anticipation "
+        "targets -> anticipation.json and .md",
+    )
+    a.add_argument(
+        "--policies",
+        nargs="+",
+        default=["best", "best+lead0.24", "anticipate", "efold-authors"],
+        help="policy names or paths; NAME+leadS puts NAME behind the lead predictor (default: best, "
+        "best+lead0.24, anticipate, efold-authors)",
+    )
+    a.add_argument("--candidate", default="anticipate", help="the policy the targets are checked for")
+    a.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
+    a.add_argument("--table-trials", default="20", help="trials per Table II condition (default 20)")
+    a.add_argument("--step-trials", default="50", help="Table III trials (default 50)")
+    a.add_argument("--speed-trials", default="10", help="trials per large step (default 10)")
+    a.add_argument("--motion-trials", default="5", help="trials per motion (default 5)")
+    a.add_argument("--no-progress", action="store_true", help="no progress bars")
+    a.set_defaults(func=_cmd_anticipation)
