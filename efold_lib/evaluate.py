@@ -11,6 +11,9 @@ module                                            what
 :mod:`efold_lib.evaluation.protocols`             the paper's test protocols (Tables II and III) and JSON
 :mod:`efold_lib.evaluation.selection`             :func:`rank_policies`, :func:`screen_policies`
 :mod:`efold_lib.evaluation.reporting`             result JSONs and the markdown tables
+:mod:`efold_lib.evaluation.speed`                 :func:`block_speed`: how fast a policy turns the block
+:mod:`efold_lib.evaluation.anticipation`          the anticipation comparison: :class:`LeadPolicy`, the motion
+                                                  suite, :func:`delay_steps`
 :mod:`efold_lib.evaluation.cli`                   ``python -m efold_lib evaluate | track | tables``
 ================================================  ===========================================================
 
@@ -20,6 +23,14 @@ Shared helpers (``DT``, seed ranges, :func:`json_safe`, :func:`write_json`) are 
 from __future__ import annotations
 
 from efold_lib.common import SCREEN_SEED, SELECTION_SEED, SUCCESS_THRESHOLDS, json_safe, machine_info, write_json
+from efold_lib.evaluation.anticipation import (
+    ANTICIPATE_SEED,
+    LeadPolicy,
+    delay_steps,
+    motion_suite,
+    policy_from_spec,
+)
+from efold_lib.evaluation.anticipation import compare as compare_anticipation
 from efold_lib.evaluation.parallel import ENGINES, TrialRunner, policy_payload, run_trials
 from efold_lib.evaluation.protocols import (
     SinusoidCondition,
@@ -85,6 +96,12 @@ THRESHOLDS = SUCCESS_THRESHOLDS
 _screen_failures = screen_failures
 
 __all__ = [
+    "ANTICIPATE_SEED",
+    "LeadPolicy",
+    "compare_anticipation",
+    "delay_steps",
+    "motion_suite",
+    "policy_from_spec",
     "DEFAULT_SEED",
     "DEFAULT_TRIALS",
     "ENGINES",

@@ -50,7 +50,16 @@ if TYPE_CHECKING:
     from efold_lib.env import EfoldBlockEnv
     from efold_lib.evaluate import Rollout
 
-__all__ = ["PALETTE", "frame_strip", "plot_rewards_vs_error", "plot_tracking", "rgb", "show_figure"]
+__all__ = [
+    "PALETTE",
+    "POLICY_COLOURS",
+    "frame_strip",
+    "policy_colour",
+    "plot_rewards_vs_error",
+    "plot_tracking",
+    "rgb",
+    "show_figure",
+]
 
 GOAL_LABEL = "goal (end effect)"
 ANGLE_LABEL = "block angle"
@@ -58,6 +67,18 @@ ANGLE_LABEL = "block angle"
 #: Colours of the quantities every plot shares (hex RGB): the robot's block angle, the goal sent, the operator's
 #: block (true angle or reading) and the HOLD shading.
 PALETTE: dict[str, str] = {"block": "#1f77b4", "goal": "#ff7f0e", "operator": "#969696", "hold": "#ebebeb"}
+#: Colours of the policies that plots compare, one per policy name (others: :func:`policy_colour`'s grey).
+POLICY_COLOURS: dict[str, str] = {
+    "best": "#1f77b4",
+    "best+lead0.24": "#2ca02c",
+    "anticipate": "#d62728",
+    "efold-authors": "#8c564b",
+}
+
+
+def policy_colour(name: str) -> str:
+    """The colour of policy ``name`` in comparison plots (:data:`POLICY_COLOURS`; a grey for any other)."""
+    return POLICY_COLOURS.get(name, "#7f7f7f")
 
 
 def rgb(name: str) -> np.ndarray:
