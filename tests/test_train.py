@@ -867,3 +867,20 @@ def test_ship_copies_the_policy_and_its_curve(tmp_path, monkeypatch):
     assert curve.read_text() == (run / "progress.csv").read_text()
     with pytest.raises(FileNotFoundError):
         tr.ship(run, "other", which="top/epoch_9999")
+
+
+def test_the_return_clip_diagnostic():
+    """Sparse returns always fit the recipe's clip; the dense reward's go past it, and the shares say how often."""
+    import numpy as np
+
+    from efold_lib.policies import ZeroPolicy
+    from efold_lib.training.diagnostics import return_clip_shares
+
+    sparse = return_clip_shares(ZeroPolicy(), reward="sparse", episodes=2, steps=100)
+    assert sparse["share_above_0"] == 0.0 and sparse["share_below_floor"] == 0.0  # r in [-1, 0], 100 steps: >= -43.4
+    assert sparse["floor"] == pytest.approx(-50.0) and -1.0 <= sparse["mean_reward"] <= 0.0
+    dense = return_clip_shares(ZeroPolicy(), reward="dense", episodes=2, steps=100)
+    assert 0.0 <= dense["share_above_0"] <= 1.0 and 0.0 <= dense["share_below_floor"] <= 1.0
+    assert dense["mean_reward"] < 0 and np.isfinite(dense["mean_return"])
+    with pytest.raises(ValueError):
+        return_clip_shares(ZeroPolicy(), gamma=1.0)
