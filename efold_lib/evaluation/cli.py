@@ -346,8 +346,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         "--policies",
         nargs="+",
         default=["best", "best+lead0.24", "anticipate", "efold-authors"],
-        help="policy names or paths; NAME+leadS puts NAME behind the lead predictor (default: best, "
-        "best+lead0.24, anticipate, efold-authors)",
+        help="policy names or paths; NAME+leadS puts NAME behind the lead predictor "
+        "(default: best best+lead0.24 anticipate efold-authors)",
     )
     a.add_argument("--candidate", default="anticipate", help="the policy the targets are checked for")
     a.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
