@@ -299,3 +299,24 @@ def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path
     assert lag["best+lead0.24"] > lag["best"]
     assert isinstance(res["targets"]["table2_abs_latency_steps_max"]["met"], bool)
     assert "Targets for `best+lead0.24`" in (tmp_path / "anticipation.md").read_text()
+
+
+def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():
+    from efold_lib.evaluation.selection import shortlist
+
+    def row(name, passed, mses):
+        return {"policy": name, "passed": passed, "sinusoid": [{"mse": m} for m in mses]}
+
+    screen = {
+        "candidates": [
+            row("a", False, [0.01, 0.01]),
+            row("b", True, [0.05, 0.03]),
+            row("c", True, [0.02, 0.02]),
+            row("d", False, [0.02, None]),
+            row("e", False, [0.03, 0.03]),
+        ]
+    }
+    assert shortlist(screen, 4) == ["c", "b", "a", "e"]
+    assert shortlist(screen, 1) == ["c"]
+    with pytest.raises(ValueError):
+        shortlist(screen, 0)

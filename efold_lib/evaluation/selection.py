@@ -31,6 +31,7 @@ __all__ = [
     "rank_policies",
     "screen_failures",
     "screen_policies",
+    "shortlist",
 ]
 
 RANK_PROTOCOLS: tuple[str, ...] = ("validation", "standard")
@@ -237,3 +238,18 @@ def screen_policies(
             "passed": [r["policy"] for r in rows if r["passed"]],
         }
     )
+
+
+def shortlist(screen: dict[str, Any], n: int = 4) -> list[str]:
+    """The ``n`` candidates of a :func:`screen_policies` result to rank on selection trials: those that passed the
+    gate, lowest mean sinusoid MSE first, then, if fewer than ``n`` passed, the failing ones in the same order.
+    A candidate that dropped the block in a sinusoid trial (no MSE) comes last."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n!r}")
+
+    def mean_mse(row: dict[str, Any]) -> float:
+        vals = [c.get("mse") for c in row.get("sinusoid", [])]
+        return float("inf") if not vals or any(v is None for v in vals) else float(sum(vals) / len(vals))
+
+    rows = sorted(screen["candidates"], key=lambda r: (not r["passed"], mean_mse(r)))
+    return [r["policy"] for r in rows[:n]]
