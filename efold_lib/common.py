@@ -74,7 +74,7 @@ SUCCESS_THRESHOLDS: tuple[float, float] = (0.1, 0.05)
 
 
 # --------------------------------------------------------------------------- policies of the tables
-TABLE_IV_POLICIES: tuple[str, ...] = ("dense", "sparse", "mixed", "efold-authors", "best")
+TABLE_IV_POLICIES: tuple[str, ...] = ("dense", "sparse", "mixed", "efold-authors", "best", "anticipate")
 """The policies of Table IV by default, both parts (``teleop-table`` and ``pong-table``)."""
 
 

@@ -38,7 +38,7 @@ __all__ = [
     "write_tables",
 ]
 
-TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best", "mixed")
+TABLE_POLICIES: tuple[str, ...] = ("efold-authors", "dense", "sparse", "best", "mixed", "anticipate")
 """Policies of the shipped tables (``best`` and ``mixed`` when they exist)."""
 PAPER_POLICIES: tuple[str, ...] = ("dense", "sparse")
 """The paper's two policies, in its tables' order."""
