@@ -245,3 +245,32 @@ def markdown(result: dict[str, Any]) -> str:
             + " |"
         )
     return "\n".join(lines) + "\n"
+
+
+def report_markdown(result: dict[str, Any]) -> str:
+    """``anticipation.md``: the command and machine, :func:`markdown`'s tables and the targets of the candidate."""
+    machine = result.get("machine") or {}
+    where = ", ".join(
+        f"{machine[k]} CPUs" if k == "cpu_count" else str(machine[k])
+        for k in ("platform", "cpu_count", "utc")
+        if k in machine
+    )
+    rows = []
+    for key, t in result.get("targets", {}).items():
+        if isinstance(t, dict):
+            v = t["value"]
+            shown = f"{v:.3g}" if isinstance(v, float) else ("not all settled" if v is None else str(v))
+            rows.append(f"| {key} | {shown} | {t['target']} | {'met' if t['met'] else 'not met'} |")
+    cand = result.get("targets", {}).get("candidate", "?")
+    return (
+        f"# Anticipation comparison\n\n`{result.get('command', '')}`"
+        + (f" on {where}" if where else "")
+        + "\n\n"
+        + "Table II cells: wrapped MSE (rad^2) / latency L (steps, negative = lag) / saturation (%). Motions: MSE / "
+        "best-fit delay of the block behind the goal (steps). Settling: 5 % band, steps from the onset; '-' = some "
+        "trial did not settle.\n\n"
+        + markdown(result)
+        + f"\nTargets for `{cand}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
+        + "\n".join(rows)
+        + "\n"
+    )

@@ -203,7 +203,7 @@ def _cmd_tables(args: argparse.Namespace) -> int:
 
 def _cmd_anticipation(args: argparse.Namespace) -> int:
     from efold_lib.common import write_json
-    from efold_lib.evaluation.anticipation import compare, markdown, policy_from_spec, targets
+    from efold_lib.evaluation.anticipation import compare, policy_from_spec, report_markdown, targets
 
     for spec in args.policies:
         try:
@@ -222,24 +222,15 @@ def _cmd_anticipation(args: argparse.Namespace) -> int:
     result = compare(list(args.policies), progress=not args.no_progress, **counts)
     result["targets"] = {"candidate": args.candidate, **targets(result, args.candidate, "efold-authors", "best")}
     result["machine"] = machine_info()
-    result["command"] = "python -m efold_lib anticipation " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in counts.items()
+    result["command"] = (
+        f"python -m efold_lib anticipation --policies {' '.join(args.policies)} --candidate {args.candidate} "
+        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in counts.items())
     )
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json(result, out / "anticipation.json")
-        rows = [
-            f"| {k} | {v['value']} | {v['target']} | {'met' if v['met'] else 'not met'} |"
-            for k, v in result["targets"].items()
-            if isinstance(v, dict)
-        ]
-        text = (
-            f"# Anticipation comparison\n\n`{result['command']}`\n\n{markdown(result)}\n"
-            f"Targets for `{args.candidate}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
-            + "\n".join(rows)
-            + "\n"
-        )
+        text = report_markdown(result)
         (out / "anticipation.md").write_text(text)
     except OSError as exc:
         raise CliError(f"cannot write to {out}: {exc.strerror or exc}") from None
