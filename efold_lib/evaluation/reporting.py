@@ -75,7 +75,8 @@ def write_results(
     progress: bool = True,
     protocols: Sequence[str] = PROTOCOLS,
 ) -> dict[str, Path]:
-    """Evaluate each policy on every protocol, write ``OUT/<policy>.json``, then the tables; returns the paths.
+    """Evaluate each policy on every protocol, write ``OUT/<policy>.json``, then the tables of every per-policy JSON
+    in ``OUT`` (:func:`write_tables`); returns the paths.
 
     ``policies`` defaults to :func:`available_table_policies`. The JSONs record the trial
     counts used (``trials``, next to the paper's ``paper_trials``), the seed and the machine.
@@ -97,7 +98,7 @@ def write_results(
         path = out / f"{_safe_name(name)}.json"
         write_json(res, path)
         paths[name] = path
-    paths["tables"] = write_tables(out, policies=names)
+    paths["tables"] = write_tables(out)  # every per-policy JSON in the folder, not only this run's
     return paths
 
 
