@@ -323,7 +323,9 @@ def test_browser_camera_frames_drive_the_goal_through_the_aruco_extractor():
     assert cam.frames == 40 and cam.bad_frames == 0
     assert app.loop.safety.goal == pytest.approx(0.6, abs=0.02) and app.loop.block_angle == pytest.approx(0.6, abs=0.05)
     assert "HOLD" not in status_text(app.status.value)
-    assert app.chart.operator[-1] == pytest.approx(0.6, abs=0.02)  # the chart's operator line is the camera reading
+    # the chart's operator line is the camera reading; a step that got no new frame (a busy machine) is a gap (NaN)
+    seen = [v for v in app.chart.operator if np.isfinite(v)]
+    assert seen and seen[-1] == pytest.approx(0.6, abs=0.02)
     app.dropdown.value = "slider"
     assert not cam.enabled
     app.close()
