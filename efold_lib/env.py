@@ -110,7 +110,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 
 from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
-from efold_lib.common import SUCCESS_THRESHOLDS
+from efold_lib.common import SUCCESS_THRESHOLDS, finite_or_none
 from efold_lib.rotations import _distance_scalar as _distance_scalar
 from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, world_z_rate
 from efold_lib.rotations import quat_yaw as quat_yaw
@@ -620,14 +620,9 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
 
 
 def _finite_number(value: Any, what: str) -> float:
-    """``float(value)`` if it is a finite number (not text, not a bool), else ``ValueError`` naming ``what``."""
-    if isinstance(value, (str, bytes, bool, np.bool_)):
-        raise ValueError(f"{what} must be a finite number, got {value!r}")
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a finite number, got {value!r}") from None
-    if not math.isfinite(out):
+    """``value`` as a float if it is a finite number (:func:`efold_lib.common.finite_or_none`), else ``ValueError``."""
+    out = finite_or_none(value)
+    if out is None:
         raise ValueError(f"{what} must be a finite number, got {value!r}")
     return out
 

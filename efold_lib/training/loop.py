@@ -27,7 +27,7 @@ from efold_lib.training.checkpoints import (
     save_checkpoint,
     save_replay_buffer,
 )
-from efold_lib.training.config import PENDING, PROGRESS, PROGRESS_FIELDS, STOP, TOP, TrainConfig
+from efold_lib.training.config import CHECKPOINT, PENDING, PROGRESS, PROGRESS_FIELDS, STOP, TOP, TrainConfig
 from efold_lib.validator import AsyncValidator, validation_numbers
 
 
@@ -138,11 +138,11 @@ def train(  # noqa: C901 - one loop: stages, epochs, validation and its two path
             f"; replay buffer: {f'{kept} transitions restored' if kept else 'empty'}"
         )
     elif cfg.init_from:
-        from efold_lib.paths import DATA_DIR
+        from efold_lib.staged import CHECKPOINTS_DIR
         from efold_lib.training.checkpoints import read_checkpoint
         from efold_lib.training.warmstart import warm_start
 
-        parent = DATA_DIR / "checkpoints" / cfg.init_from / "checkpoint.pt"
+        parent = CHECKPOINTS_DIR / cfg.init_from / CHECKPOINT
         if not parent.exists():
             raise FileNotFoundError(f"init_from: {parent} not found")
         done = warm_start(model, venv, read_checkpoint(parent), cfg)

@@ -51,8 +51,7 @@ def rate_statistics(cfg: TrainConfig, episodes: int = 400, seed: int = 0) -> tup
     for _ in range(int(episodes)):
         if cfg.human_goals and rng.random() < float(cfg.human_fraction):
             traj = HumanLike(int(rng.integers(2**31 - 1)), horizon=cfg.episode_steps + 1, max_speed=cfg.human_max_speed)
-            g = np.array([traj(t) for t in range(cfg.episode_steps + 1)])
-            rates.append(np.diff(g) / DT)
+            rates.append(np.diff(traj.values(cfg.episode_steps + 1)) / DT)
         else:
             rates.append(np.zeros(cfg.episode_steps))
     r = np.concatenate(rates)
