@@ -26,6 +26,7 @@ handful of numpy globals, allowed one by one in :data:`LEGACY_NUMPY_GLOBALS`).
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from pathlib import Path
@@ -115,6 +116,27 @@ def available_policies() -> list[str]:
             if d.is_dir() and (d / SIDECAR_NAME).is_file() and d.name not in BUILTIN_NAMES
         )
     return names
+
+
+def policy_origin(name: str) -> str:
+    """One line on where the shipped policy ``data/policies/<name>/`` comes from: its run and epoch, and for a
+    median-seed choice (:mod:`efold_lib.training.median_seed`) the seeds it was chosen from. ``""`` when the
+    sidecar says nothing about it (or there is no such policy)."""
+    path = POLICIES_DIR / str(name) / SIDECAR_NAME
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8")).get("metadata") or {}
+    except (OSError, ValueError, AttributeError):
+        return ""
+    if not isinstance(meta, dict) or not meta.get("run"):
+        return ""
+    line = f"{meta['run']} at epoch {meta.get('epoch', '?')}"
+    sel = meta.get("selection")
+    if isinstance(sel, dict):
+        finals = sel.get("final_validation") or {}
+        line += f", the median of {len(finals)} finished seed(s) by final validation"
+        if sel.get("provisional"):
+            line += f" (provisional: {sel.get('min_seeds', 3)} needed)"
+    return line
 
 
 def _load_authors(backend: str) -> NormalizedMLPPolicy:

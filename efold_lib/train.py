@@ -85,9 +85,9 @@ from efold_lib.training.loop import (  # noqa: F401
     _keep_top,
     _read_progress,
     _save_policy_dir,
-    _sidecar_meta,
     _write_progress,
     learner_label,
+    sidecar_meta,
     train,
     versions,
 )

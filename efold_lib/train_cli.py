@@ -289,6 +289,36 @@ def _run_recipe(args: argparse.Namespace, rec: Any, overrides: dict[str, Any], c
     return 0
 
 
+def _ship_median(args: argparse.Namespace) -> int:
+    from efold_lib.recipes import RecipeError
+    from efold_lib.training.median_seed import ship_median
+
+    try:
+        dest, choice = ship_median(args.recipe, args.name or args.recipe, allow_fewer=args.allow_fewer)
+    except (ValueError, FileNotFoundError, RecipeError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps({"policy": str(dest), **choice.to_json()}, indent=2))
+    return 0
+
+
+def add_ship_median(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "ship-median",
+        help="ship the median seed of a recipe (by final validation) at its last epoch as a policy",
+        description="Apply efold_lib.training.median_seed's rule to data/training/<recipe>-seed*.csv and write the "
+        "chosen seed's last-epoch actor, from its committed checkpoint, to data/policies/<name>/.",
+    )
+    p.add_argument("--recipe", required=True, help="a recipe name (train --list-recipes)")
+    p.add_argument("--name", default=None, help="the policy's name (default: the recipe's)")
+    p.add_argument(
+        "--allow-fewer",
+        action="store_true",
+        help="choose from fewer than 3 finished seeds; the policy is marked provisional",
+    )
+    p.set_defaults(func=_ship_median)
+
+
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``train`` (called by :func:`efold_lib.cli.build_parser`)."""
+    """Register ``train`` and ``ship-median`` (called by :func:`efold_lib.cli.build_parser`)."""
     add_train(sub)
+    add_ship_median(sub)

@@ -172,11 +172,11 @@ def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys
 
 
 def test_a_sidecar_names_its_recipe_commit_checkpoint_and_command():
-    from efold_lib.training.loop import _sidecar_meta, regenerate_command
+    from efold_lib.training.loop import regenerate_command, sidecar_meta
 
     c = recipes.config(recipes.load_recipe("paper-dense"), 2, overrides={"precision": "bf16"})
     state = {"epoch": 4, "env_steps": 40_000, "gradient_steps": 7_800, "wall_clock_s": 360.0, "stages": 1}
-    meta = _sidecar_meta(c, state, {"success_01": 0.2, "learner": "compiled-bf16"})
+    meta = sidecar_meta(c, state, {"success_01": 0.2, "learner": "compiled-bf16"})
     assert meta["recipe"] == "paper-dense" and meta["run"] == "paper-dense-precisionbf16-seed2"
     assert meta["command"] == "python -m efold_lib train --recipe paper-dense --seed 2 --precision bf16"
     assert meta["checkpoint"].startswith("data/checkpoints/paper-dense-precisionbf16-seed2/checkpoint.pt")

@@ -25,6 +25,7 @@ from efold_lib.evaluation.protocols import evaluate_policy
 from efold_lib.evaluation.trials import DEFAULT_SEED, PROTOCOLS, SINUSOID_CONDITIONS, STEP_KEYS, TRACKING_KEYS
 from efold_lib.paper import PaperTables, load_paper_tables
 from efold_lib.paths import PAPER_TABLES_JSON, RESULTS_DIR
+from efold_lib.policies import policy_origin
 
 __all__ = [
     "TABLE_POLICIES",
@@ -95,6 +96,9 @@ def write_results(
             ray_address=ray_address,
             progress=progress,
         )
+        origin = policy_origin(name) if isinstance(name, str) else ""
+        if origin:
+            res["origin"] = origin
         path = out / f"{_safe_name(name)}.json"
         write_json(res, path)
         paths[name] = path
@@ -301,6 +305,7 @@ def format_tables(results: Mapping[str, Mapping[str, Any]], paper: PaperTables |
             f"* {name}: trials {used}{' -- reduced counts' if res.get('reduced_trials') else ''}; "
             f"seed {res.get('seed')}, workers {res.get('workers')}, {res.get('wall_s')} s on "
             f"{m.get('cpu_count')} CPUs ({m.get('platform')}), {m.get('utc')}"
+            + (f"; policy: {res['origin']}" if res.get("origin") else "")
         )
     if info:
         lines += ["Measured here:", "", *info, ""]

@@ -164,7 +164,7 @@ def train(  # noqa: C901 - one loop: stages, epochs, validation and its two path
         """One validated epoch: its row in the curve, the latest / best / top-k policies."""
         rows.append(row)
         _write_progress(run_dir / PROGRESS, rows)
-        meta = _sidecar_meta(cfg, {**at, "stages": state["stages"]}, row)
+        meta = sidecar_meta(cfg, {**at, "stages": state["stages"]}, row)
         _save_policy_dir(policy, run_dir / "policy", meta)
         if row.get("success_01", "") == "":  # the validator gave up on this epoch: nothing to rank it by
             return
@@ -313,7 +313,7 @@ def regenerate_command(cfg: TrainConfig) -> str:
     )
 
 
-def _sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
+def sidecar_meta(cfg: TrainConfig, state: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     from efold_lib.training.names import run_name
 
     return {

@@ -1,0 +1,105 @@
+"""The median-seed rule that picks the paper methods' policies for Tables II-IV, and shipping its choice."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from efold_lib import recipes
+from efold_lib.cli import main
+from efold_lib.env import make_env
+from efold_lib.policies import load_policy
+from efold_lib.staged import snapshot_run, train_recipe
+from efold_lib.training.median_seed import median_seed, policy_from_checkpoint, seed_finals, ship_median
+
+
+def _curve(path, finals_by_epoch):
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, ["epoch", "success_01"])
+        w.writeheader()
+        for epoch, s in finals_by_epoch:
+            w.writerow({"epoch": epoch, "success_01": s})
+
+
+def test_the_median_seed_is_the_middle_final_validation_of_the_finished_seeds(tmp_path):
+    # paper-sparse runs 200 epochs; seed 3 stops early, seed 9's last row has no validation (its epoch is odd)
+    _curve(tmp_path / "paper-sparse-seed0.csv", [(100, 0.95), (200, 0.70)])  # final, not best, counts
+    _curve(tmp_path / "paper-sparse-seed1.csv", [(200, 0.90)])
+    _curve(tmp_path / "paper-sparse-seed2.csv", [(200, 0.60)])
+    _curve(tmp_path / "paper-sparse-seed3.csv", [(120, 0.99)])
+    _curve(tmp_path / "paper-sparse-precisionbf16-seed4.csv", [(200, 0.65)])  # a labelled variant: not a seed
+    finals, unfinished, epochs = seed_finals("paper-sparse", tmp_path)
+    assert finals == {0: 0.70, 1: 0.90, 2: 0.60} and unfinished == {3: 120} and epochs == 200
+    choice = median_seed("paper-sparse", tmp_path)
+    assert choice.seed == 0 and not choice.provisional and choice.run == "paper-sparse-seed0"
+    assert choice.to_json()["final_validation"] == {"0": 0.7, "1": 0.9, "2": 0.6}
+    _curve(tmp_path / "paper-sparse-seed5.csv", [(200, 0.80)])  # four seeds: the lower middle one
+    assert median_seed("paper-sparse", tmp_path).seed == 0
+    _curve(tmp_path / "paper-sparse-seed6.csv", [(200, 0.70)])  # a tie: the lower seed ranks first
+    assert median_seed("paper-sparse", tmp_path).seed == 6  # ranked 2(.6) 0(.7) 6(.7) 5(.8) 1(.9)
+
+
+def test_fewer_than_three_finished_seeds_need_consent_and_are_provisional(tmp_path):
+    _curve(tmp_path / "paper-dense-seed0.csv", [(200, 0.24)])
+    _curve(tmp_path / "paper-dense-seed1.csv", [(150, 0.30)])
+    with pytest.raises(ValueError, match="1 of the 3 seeds of paper-dense have finished"):
+        median_seed("paper-dense", tmp_path)
+    choice = median_seed("paper-dense", tmp_path, allow_fewer=True)
+    assert choice.seed == 0 and choice.provisional and choice.to_json()["unfinished_seeds"] == {"1": 150}
+    with pytest.raises(ValueError, match="no seed of paper-dense"):
+        median_seed("paper-dense", tmp_path / "empty")
+
+
+def test_the_shipped_median_is_the_runs_last_epoch_actor_from_its_checkpoint(tmp_path):
+    base = recipes.load_recipe("paper-sparse")
+    tiny = dict(
+        epochs=2,
+        cycles_per_epoch=1,
+        episodes_per_cycle=2,
+        episode_steps=50,
+        learning_starts=100,
+        buffer_size=3000,
+        val_trials=2,
+        val_standard_episodes=2,
+        eval_every=1,
+        keep_top=1,
+        batch_size=32,
+        hidden=[32, 32],
+        compile=False,
+    )
+    rec = recipes.Recipe("tiny-sparse", "a 2-epoch paper-sparse", {**base.settings, **tiny})
+    runs, ckpt, training, policies = (tmp_path / d for d in ("runs", "ckpt", "training", "policies"))
+    train_recipe(rec, 0, runs_root=runs, progress=False, checkpoints=ckpt)
+    snapshot_run("tiny-sparse-seed0", runs, ckpt, training)
+    dest, choice = ship_median(rec, "tiny", training, ckpt, policies, allow_fewer=True)
+    assert choice.seed == 0 and choice.provisional
+    shipped, latest = load_policy(dest), load_policy(runs / "tiny-sparse-seed0" / "policy")
+    env = make_env("sparse")
+    for s in range(3):
+        obs, _ = env.reset(seed=s)
+        np.testing.assert_array_equal(shipped.act(obs), latest.act(obs))  # bit for bit: the same weights
+    meta = json.loads((dest / "policy.json").read_text())["metadata"]
+    assert meta["run"] == "tiny-sparse-seed0" and meta["epoch"] == 2 and meta["recipe"] == "tiny-sparse"
+    assert meta["selection"]["provisional"] is True and meta["selection"]["final_validation"].keys() == {"0"}
+    assert meta["command"] == "python -m efold_lib train --recipe tiny-sparse --seed 0"
+    policy, state = policy_from_checkpoint(ckpt / "tiny-sparse-seed0" / "checkpoint.pt")
+    assert state["epoch"] == 2
+    with pytest.raises(ValueError, match="policy name"):
+        ship_median(rec, "../elsewhere", training, ckpt, policies, allow_fewer=True)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["ship-median", "--recipe", "no-such-recipe"],
+        ["ship-median", "--recipe", "paper-sparse", "--name", "a/b", "--allow-fewer"],
+        ["ship-median"],
+    ],
+)
+def test_ship_median_cli_bad_input_exits_2_with_one_line(argv, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
