@@ -320,3 +320,30 @@ def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():
     assert shortlist(screen, 1) == ["c"]
     with pytest.raises(ValueError):
         shortlist(screen, 0)
+
+
+def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_column_reads_nothing(tmp_path):
+    import torch
+
+    from efold_lib.cli import main
+    from efold_lib.evaluation.anticipation import LeadPolicy
+    from efold_lib.training.diagnostics import implied_lead, input_weight_norms
+
+    got = implied_lead(LeadPolicy("best", 0.1), episodes=2)
+    assert got["median_s"] == pytest.approx(0.1, abs=0.003) and got["unexplained"] < 1e-6 and got["states"] == 12
+    torch.manual_seed(0)
+    actor = MLPActor(69, 20, hidden=(32,))
+    with torch.no_grad():
+        actor.layers()[0].weight[:, 68] = 0.0  # a fresh warm start: the rate's column is zero
+    rng = np.random.default_rng(0)
+    pol = NormalizedMLPPolicy(actor, rng.standard_normal(61), np.ones(61), np.zeros(8), np.ones(8))
+    norms = input_weight_norms(pol)
+    assert norms["goal rate"] == 0.0 and norms["observation"] > 0.1
+    blind = implied_lead(pol, episodes=1)  # the rate changes no action: no state counts
+    assert blind["median_s"] == 0.0 and blind["unexplained"] == 1.0
+    assert "goal rate" not in input_weight_norms(load_policy("best"))
+    with pytest.raises(ValueError, match="goal_dim 8"):
+        implied_lead(load_policy("best"))
+    assert main(["rate-input", "--policies", "best+lead0.2", "--out", str(tmp_path)]) == 0
+    assert "| best+lead0.2 | - / - / - | +0.200 (+0.200 to +0.200) | 0.00 |" in (tmp_path / "rate_input.md").read_text()
+    assert main(["rate-input", "--kept", str(tmp_path / "no-top"), "--out", str(tmp_path)]) == 2
