@@ -103,3 +103,25 @@ def test_ship_median_cli_bad_input_exits_2_with_one_line(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_a_policys_origin_line_names_its_run_epoch_and_a_provisional_median(tmp_path, monkeypatch):
+    import efold_lib.policies as policies
+    from efold_lib.policies import MLPActor, NormalizedMLPPolicy, policy_origin, save_policy
+
+    rng = np.random.default_rng(0)
+    pol = NormalizedMLPPolicy(
+        MLPActor(68, 20, hidden=(8,)), rng.standard_normal(61), np.ones(61), np.zeros(7), np.ones(7)
+    )
+    sel = {"final_validation": {"0": 0.85}, "provisional": True, "min_seeds": 3}
+    save_policy(pol, tmp_path / "median", {"run": "paper-sparse-seed0", "epoch": 200, "selection": sel})
+    save_policy(
+        pol, tmp_path / "final", {"run": "paper-sparse-seed1", "epoch": 200, "selection": {**sel, "provisional": False}}
+    )
+    save_policy(pol, tmp_path / "bare", {"name": "bare"})
+    monkeypatch.setattr(policies, "POLICIES_DIR", tmp_path)
+    assert policy_origin("median") == (
+        "paper-sparse-seed0 at epoch 200, the median of 1 finished seed(s) by final validation (provisional: 3 needed)"
+    )
+    assert policy_origin("final").endswith("by final validation")
+    assert policy_origin("bare") == "" and policy_origin("absent") == ""
