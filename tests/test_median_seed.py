@@ -85,6 +85,7 @@ def test_the_shipped_median_is_the_runs_last_epoch_actor_from_its_checkpoint(tmp
     assert meta["run"] == "tiny-sparse-seed0" and meta["epoch"] == 2 and meta["recipe"] == "tiny-sparse"
     assert meta["selection"]["provisional"] is True and meta["selection"]["final_validation"].keys() == {"0"}
     assert meta["command"] == "python -m efold_lib train --recipe tiny-sparse --seed 0"
+    assert meta["ship_command"] == "python -m efold_lib ship-median --recipe tiny-sparse --name tiny --allow-fewer"
     policy, state = policy_from_checkpoint(ckpt / "tiny-sparse-seed0" / "checkpoint.pt")
     assert state["epoch"] == 2
     with pytest.raises(ValueError, match="policy name"):

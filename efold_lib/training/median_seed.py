@@ -185,6 +185,9 @@ def ship_median(
     meta["checkpoint"] = f"data/checkpoints/{choice.run}/checkpoint.pt (epoch {state['epoch']})"
     meta["selection"] = choice.to_json()
     meta["name"] = name
+    meta["ship_command"] = f"python -m efold_lib ship-median --recipe {choice.recipe} --name {name}" + (
+        " --allow-fewer" if choice.provisional else ""
+    )  # after `command` has trained every seed
     dest = Path(policies) / name
     tmp = Path(policies) / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
