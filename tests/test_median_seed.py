@@ -1,4 +1,5 @@
-"""The median-seed rule that picks the paper methods' policies for Tables II-IV, and shipping its choice."""
+"""Seeds: the median-seed rule that picks the paper methods' policies for Tables II-IV, shipping its choice, and the
+spread across seeds."""
 
 from __future__ import annotations
 
@@ -126,3 +127,30 @@ def test_a_policys_origin_line_names_its_run_epoch_and_a_provisional_median(tmp_
     )
     assert policy_origin("final").endswith("by final validation")
     assert policy_origin("bare") == "" and policy_origin("absent") == ""
+
+
+def test_the_seed_spread_reports_mean_and_range_never_one_seed():
+    from efold_lib.evaluation.reporting import seed_spread, seed_spread_markdown
+
+    def res(val, std, mses):
+        conds = [{"alpha": a, "omega": w, "mse": {"mean": m}} for (a, w), m in zip([(0.5, 0.1), (1, 0.05)], mses)]
+        return {
+            "protocols": {
+                "validation": {"success_rate_0.1": val},
+                "standard": {"success_rate_0.1": std},
+                "sinusoid": {"conditions": conds},
+            }
+        }
+
+    results = {"best": res(0.93, 0.94, [0.015, 0.018]), "best-seed2": res(0.87, 0.90, [0.021, 0.030])}
+    results["best-seed3"] = res(0.90, 0.92, [0.018, 0.024])
+    spread = seed_spread(results)
+    assert spread["validation success@0.1"] == pytest.approx({"mean": 0.9, "min": 0.87, "max": 0.93, "seeds": 3})
+    assert spread["Table II MSE (1, 0.05)"] == pytest.approx({"mean": 0.024, "min": 0.018, "max": 0.030, "seeds": 3})
+    md = seed_spread_markdown(results)
+    assert (
+        "Across 3 seeds (best, best-seed2, best-seed3)" in md
+        and "| standard success@0.1 | 0.92 | 0.90 | 0.94 | 3 |" in md
+    )
+    with pytest.raises(ValueError, match="at least two"):
+        seed_spread({"best": results["best"]})

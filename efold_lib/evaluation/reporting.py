@@ -20,6 +20,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from efold_lib.common import DT, atomic_write, write_json
 from efold_lib.evaluation.protocols import evaluate_policy
 from efold_lib.evaluation.trials import DEFAULT_SEED, PROTOCOLS, SINUSOID_CONDITIONS, STEP_KEYS, TRACKING_KEYS
@@ -328,3 +330,40 @@ def write_tables(
     md = atomic_write(d / "tables.md", "# Tables II and III, measured here\n\n" + format_tables(results, tables))
     write_json({"policies": list(results), **table_rows(results, tables)}, d / "tables.json")
     return md
+
+
+def seed_spread(results: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """Mean, min and max across several policies' results (the seeds of one recipe, e.g. ``best``,
+    ``best-seed2``, ``best-seed3``): validation and standard success at 0.1 rad and the four Table II MSE cells.
+    Reports the spread, never one seed's number. Raises ``ValueError`` for fewer than two results."""
+    if len(results) < 2:
+        raise ValueError(f"a spread needs at least two seeds' results, got {len(results)}")
+    values: dict[str, list[float]] = {}
+    for res in results.values():
+        prot = res.get("protocols", {})
+        for p in ("validation", "standard"):
+            if prot.get(p):
+                values.setdefault(f"{p} success@0.1", []).append(float(prot[p]["success_rate_0.1"]))
+        for c in (prot.get("sinusoid") or {}).get("conditions", []):
+            mse = (c.get("mse") or {}).get("mean")
+            if mse is not None:
+                values.setdefault(f"Table II MSE ({c['alpha']:g}, {c['omega']:g})", []).append(float(mse))
+    return {
+        k: {"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v)), "seeds": len(v)}
+        for k, v in values.items()
+    }
+
+
+def seed_spread_markdown(results: Mapping[str, Mapping[str, Any]]) -> str:
+    """:func:`seed_spread` as a markdown table, naming the policies it spans."""
+    spread = seed_spread(results)
+    lines = [
+        f"Across {len(results)} seeds ({', '.join(results)}):",
+        "",
+        "| measure | mean | min | max | seeds |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for k, v in spread.items():
+        digits = 2 if "success" in k else 4
+        lines.append(f"| {k} | {v['mean']:.{digits}f} | {v['min']:.{digits}f} | {v['max']:.{digits}f} | {v['seeds']} |")
+    return "\n".join(lines)
