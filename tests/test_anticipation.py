@@ -347,3 +347,41 @@ def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_colu
     assert main(["rate-input", "--policies", "best+lead0.2", "--out", str(tmp_path)]) == 0
     assert "| best+lead0.2 | - / - / - | +0.200 (+0.200 to +0.200) | 0.00 |" in (tmp_path / "rate_input.md").read_text()
     assert main(["rate-input", "--kept", str(tmp_path / "no-top"), "--out", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize("motion", [False, True])
+def test_her_relabelled_goals_freeze_or_follow_the_blocks_own_path(motion):
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    cfg = TrainConfig(
+        reward="sparse",
+        goal_rate=True,
+        her_goal_motion=motion,
+        episode_steps=30,
+        buffer_size=1000,
+        learning_starts=10_000,  # collect only: no gradient step
+        batch_size=16,
+        hidden=(16,),
+        compile=False,
+    )
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=90, reset_num_timesteps=False)  # three finished episodes
+    buf = model.replay_buffer
+    rows = np.arange(0, 60)  # the first two episodes
+    np.random.seed(0)
+    samples = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
+    goal, next_goal = (samples.observations["desired_goal"].numpy(), samples.next_observations["desired_goal"].numpy())
+    achieved = buf.next_observations["achieved_goal"][:, 0]
+    assert goal.shape == (60, 8)
+    moved = 0
+    for i, row in enumerate(rows):
+        start, length = int(buf.ep_start[row, 0]), int(buf.ep_length[row, 0])
+        steps = [j for j in range(row - start, length) if np.array_equal(achieved[start + j], goal[i])]
+        assert steps, "a relabelled goal is an achieved goal of a later step of the same episode"
+        j = steps[0]
+        want = achieved[start + min(j + 1, length - 1)] if motion else goal[i]
+        np.testing.assert_array_equal(next_goal[i], want)
+        moved += not np.array_equal(next_goal[i], goal[i])
+    assert (moved > 40) if motion else (moved == 0)
+    venv.close()

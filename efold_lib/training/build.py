@@ -13,7 +13,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from efold_lib.env import EfoldBlockEnv, make_env
 from efold_lib.training.config import TrainConfig
-from efold_lib.training.extensions import ALGOS, HerGoalNormalize, HumanGoalCurriculum, ObsGoalExtractor
+from efold_lib.training.extensions import (
+    ALGOS,
+    GoalMotionHerReplayBuffer,
+    HerGoalNormalize,
+    HumanGoalCurriculum,
+    ObsGoalExtractor,
+)
 
 
 def make_vec_env(cfg: TrainConfig) -> VecNormalize:
@@ -86,7 +92,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
             else (cfg.episode_steps * cfg.episodes_per_cycle // cfg.n_envs, "step")
         ),
         gradient_steps=cfg.gradient_steps_per_cycle,
-        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_class=GoalMotionHerReplayBuffer if cfg.her_goal_motion else HerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
         policy_kwargs=dict(net_arch=list(cfg.hidden), features_extractor_class=ObsGoalExtractor),
         seed=cfg.seed,

@@ -82,6 +82,11 @@ class TrainConfig:
     Larger values trade tracking speed for fewer saturated commands and less energy; a resume may change it."""
     her_k: int = 4
     """Relabelled goals per real transition (HER ``future``)."""
+    her_goal_motion: bool = False
+    """HER relabels with a goal that moves: the block's own later path (the goal of the next state is the pose one
+    step further on), so a relabelled goal moves at the rate it carries
+    (:class:`efold_lib.training.extensions.GoalMotionHerReplayBuffer`). ``False`` (every run before this field)
+    is SB3's HER: one frozen goal per relabelled transition."""
     clip_obs: float = 200.0
     """Raw observation and goal clip before normalisation."""
     clip_norm: float = 5.0
@@ -247,7 +252,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
-        for name in ("compile", "async_validation", "goal_rate"):
+        for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.init_from, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*|", self.init_from):

@@ -1,5 +1,6 @@
 """The SB3 extensions of the paper's recipe: the 68-input extractor, the human-like goal curriculum, DDPG with
-random actions, the action penalty, the critic clip and one target update per cycle, and the HER goal normaliser."""
+random actions, the action penalty, the critic clip and one target update per cycle, the HER goal normaliser, and
+HER relabelling with goals that move (:class:`GoalMotionHerReplayBuffer`)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3 import DDPG, SAC
+from stable_baselines3 import DDPG, SAC, HerReplayBuffer
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -239,3 +241,50 @@ class HerGoalNormalize(VecNormalize):
         out = super().reset()
         self._update_goal_stats()
         return out
+
+
+class GoalMotionHerReplayBuffer(HerReplayBuffer):
+    """HER ``future`` relabelling with a goal that **moves**: the block's own path, a few steps ahead.
+
+    SB3's HER gives a relabelled transition ``(s_t, a_t, s_t+1)`` one frozen goal, the pose the block reached after
+    some later step ``j`` of the episode, in both ``s_t`` and ``s_t+1``. With the goal's rate as an input
+    (``goal_rate``) that goal carries the block's rate at ``j`` while it does not move: four relabelled goals in
+    five would teach the networks that the rate says nothing about where the goal goes next, which is the one thing
+    an anticipating policy must learn from it.
+
+    Here the goal of ``s_t`` is the achieved goal after step ``j`` (as SB3's), and the goal of ``s_t+1`` is the
+    achieved goal after step ``j + 1`` (the same one at the episode's last step). So the relabelled goal follows the
+    block's own later path, ``j - t`` steps ahead, and moves at the rate it carries. The reward is SB3's: the pose
+    reached after ``a_t`` against the goal of ``s_t``, as :meth:`efold_lib.env.EfoldBlockEnv.step` scores a real
+    transition of a moving goal. Only ``goal_selection_strategy="future"`` is supported; real transitions are
+    unchanged. ``TrainConfig.her_goal_motion`` selects it."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if self.goal_selection_strategy.name != "FUTURE":
+            raise ValueError("GoalMotionHerReplayBuffer relabels with the 'future' strategy only")
+        self._goal_index: np.ndarray | None = None
+
+    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """A later step ``j`` of the same episode, uniformly from the current one to the last (inclusive, as SB3's
+        ``future``): its achieved goal, and ``j`` kept for the next goal."""
+        start = self.ep_start[batch_indices, env_indices]
+        length = self.ep_length[batch_indices, env_indices]
+        here = (batch_indices - start) % self.buffer_size
+        j = np.random.randint(here, length)
+        self._goal_index = np.stack([j, length, start])
+        return self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
+
+    def _get_virtual_samples(
+        self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
+    ) -> DictReplayBufferSamples:
+        samples = super()._get_virtual_samples(batch_indices, env_indices, env)
+        assert self._goal_index is not None
+        j, length, start = self._goal_index
+        after = (np.minimum(j + 1, length - 1) + start) % self.buffer_size
+        raw = {key: obs[batch_indices, env_indices, :] for key, obs in self.next_observations.items()}
+        raw["desired_goal"] = self.next_observations["achieved_goal"][after, env_indices]
+        norm = self._normalize_obs(raw, env)
+        samples.next_observations["desired_goal"] = self.to_torch(norm["desired_goal"])  # type: ignore[index]
+        self._goal_index = None
+        return samples
