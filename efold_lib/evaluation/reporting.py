@@ -27,7 +27,6 @@ from efold_lib.evaluation.protocols import evaluate_policy
 from efold_lib.evaluation.trials import DEFAULT_SEED, PROTOCOLS, SINUSOID_CONDITIONS, STEP_KEYS, TRACKING_KEYS
 from efold_lib.paper import PaperTables, load_paper_tables
 from efold_lib.paths import PAPER_TABLES_JSON, RESULTS_DIR
-from efold_lib.policies import policy_origin
 
 __all__ = [
     "TABLE_POLICIES",
@@ -84,6 +83,8 @@ def write_results(
     ``policies`` defaults to :func:`available_table_policies`. The JSONs record the trial
     counts used (``trials``, next to the paper's ``paper_trials``), the seed and the machine.
     """
+    from efold_lib.policies import policy_origin  # the policy stack (and SB3) only when policies are evaluated
+
     names = list(policies) if policies is not None else available_table_policies()
     out = Path(out_dir)
     paths: dict[str, Path] = {}
