@@ -298,7 +298,10 @@ def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path
     lag = {s: np.mean([c["latency_steps"]["mean"] for c in res["results"][s]["table2"]]) for s in specs}
     assert lag["best+lead0.24"] > lag["best"]
     assert isinstance(res["targets"]["table2_abs_latency_steps_max"]["met"], bool)
-    assert "Targets for `best+lead0.24`" in (tmp_path / "anticipation.md").read_text()
+    md = (tmp_path / "anticipation.md").read_text()
+    assert "Targets for `best+lead0.24`" in md
+    met = sum(t["met"] for k, t in res["targets"].items() if k != "candidate")
+    assert f"| targets met | {met} |" in md  # the matrix counts the candidate's targets as its own table does
 
 
 def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():

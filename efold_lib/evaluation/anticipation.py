@@ -258,19 +258,54 @@ def report_markdown(result: dict[str, Any]) -> str:
     rows = []
     for key, t in result.get("targets", {}).items():
         if isinstance(t, dict):
-            v = t["value"]
-            shown = f"{v:.3g}" if isinstance(v, float) else ("not all settled" if v is None else str(v))
-            rows.append(f"| {key} | {shown} | {t['target']} | {'met' if t['met'] else 'not met'} |")
+            rows.append(f"| {key} | {_shown(t['value'])} | {t['target']} | {'met' if t['met'] else 'not met'} |")
     cand = result.get("targets", {}).get("candidate", "?")
+    return (
+        _report_head(result, where)
+        + f"\nTargets for `{cand}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
+        + "\n".join(rows)
+        + "\n"
+        + _targets_matrix(result)
+    )
+
+
+def _shown(v: Any) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else ("not all settled" if v is None else str(v))
+
+
+def _targets_matrix(result: dict[str, Any]) -> str:
+    """Every policy but the two references against every target: met or not (empty without both references)."""
+    refs = ("efold-authors", "best")
+    if not all(r in result.get("results", {}) for r in refs):
+        return ""
+    names = [p for p in result["policies"] if p not in refs]
+    checked = {p: targets(result, p, *refs) for p in names}
+    if not checked:
+        return ""
+    keys = list(next(iter(checked.values())))
+    lines = [
+        "",
+        "Every policy against the targets (met / not met, value in brackets):",
+        "",
+        "| target | " + " | ".join(f"`{p}`" for p in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for k in keys:
+        cells = []
+        for p in names:
+            t = checked[p][k]
+            cells.append(f"{'met' if t['met'] else 'not met'} ({_shown(t['value'])})")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    lines.append("| targets met | " + " | ".join(str(sum(t["met"] for t in checked[p].values())) for p in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _report_head(result: dict[str, Any], where: str) -> str:
     return (
         f"# Anticipation comparison\n\n`{result.get('command', '')}`"
         + (f" on {where}" if where else "")
         + "\n\n"
         + "Table II cells: wrapped MSE (rad^2) / latency L (steps, negative = lag) / saturation (%). Motions: MSE / "
         "best-fit delay of the block behind the goal (steps). Settling: 5 % band, steps from the onset; '-' = some "
-        "trial did not settle.\n\n"
-        + markdown(result)
-        + f"\nTargets for `{cand}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
-        + "\n".join(rows)
-        + "\n"
+        "trial did not settle.\n\n" + markdown(result)
     )
