@@ -42,6 +42,7 @@ __all__ = [
     "TEST_SEED",
     "VALIDATION_SEED",
     "atomic_write",
+    "replace_dir",
     "finite_or_none",
     "json_safe",
     "json_text",
@@ -155,6 +156,26 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
             pass
         raise
     return p
+
+
+def replace_dir(dest: str | os.PathLike[str], fill: Callable[[Path], Any]) -> Path:
+    """Make the folder ``dest`` anew: ``fill(tmp)`` writes a hidden sibling folder, which then replaces ``dest``.
+
+    A failure in ``fill`` leaves ``dest`` as it was (the half-written sibling is removed); readers never see a
+    half-filled ``dest``, only, for a moment, none at all."""
+    import shutil
+
+    d = Path(dest)
+    tmp = d.parent / f".{d.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        fill(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(d, ignore_errors=True)
+    os.replace(tmp, d)
+    return d
 
 
 def write_json(data: Any, out: str | os.PathLike[str]) -> Path | None:

@@ -26,7 +26,6 @@ handful of numpy globals, allowed one by one in :data:`LEGACY_NUMPY_GLOBALS`).
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
@@ -39,6 +38,7 @@ from efold_lib.policy_files import (  # noqa: F401
     SAFETENSORS_NAME,
     SIDECAR_NAME,
     PolicyLoadError,
+    _read_sidecar,
     file_sha256,
     load_policy_dir,
     load_policy_files,
@@ -122,10 +122,9 @@ def policy_origin(name: str) -> str:
     """One line on where the shipped policy ``data/policies/<name>/`` comes from: its run and epoch, and for a
     median-seed choice (:mod:`efold_lib.training.median_seed`) the seeds it was chosen from. ``""`` when the
     sidecar says nothing about it (or there is no such policy)."""
-    path = POLICIES_DIR / str(name) / SIDECAR_NAME
     try:
-        meta = json.loads(path.read_text(encoding="utf-8")).get("metadata") or {}
-    except (OSError, ValueError, AttributeError):
+        meta = _read_sidecar(POLICIES_DIR / str(name) / SIDECAR_NAME).get("metadata") or {}
+    except PolicyLoadError:
         return ""
     if not isinstance(meta, dict) or not meta.get("run"):
         return ""

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from efold_lib.common import replace_dir
 from efold_lib.paths import DATA_DIR, REPO_DIR, TRAINING_DIR
 from efold_lib.recipes import Recipe, config, load_recipe
 
@@ -103,17 +104,16 @@ def snapshot_run(
     run_dir = Path(runs_root) / name
     if not (run_dir / "checkpoint.pt").exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint")
-    dest = Path(checkpoints) / name
-    tmp = Path(checkpoints) / f".{name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in _CARRIED:
-        if (run_dir / f).exists():
-            shutil.copy2(run_dir / f, tmp / f)
-    if (run_dir / "top").is_dir():
-        shutil.copytree(run_dir / "top", tmp / "top")
-    shutil.rmtree(dest, ignore_errors=True)
-    tmp.rename(dest)
+
+    def fill(tmp: Path) -> None:
+        tmp.mkdir(parents=True)
+        for f in _CARRIED:
+            if (run_dir / f).exists():
+                shutil.copy2(run_dir / f, tmp / f)
+        if (run_dir / "top").is_dir():
+            shutil.copytree(run_dir / "top", tmp / "top")
+
+    dest = replace_dir(Path(checkpoints) / name, fill)
     Path(training).mkdir(parents=True, exist_ok=True)
     if (dest / "progress.csv").exists():
         shutil.copy2(dest / "progress.csv", Path(training) / f"{name}.csv")

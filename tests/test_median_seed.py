@@ -14,7 +14,8 @@ from efold_lib.cli import main
 from efold_lib.env import make_env
 from efold_lib.policies import load_policy
 from efold_lib.staged import snapshot_run, train_recipe
-from efold_lib.training.median_seed import median_seed, policy_from_checkpoint, seed_finals, ship_median
+from efold_lib.training.checkpoints import policy_from_checkpoint
+from efold_lib.training.median_seed import median_seed, seed_finals, ship_median
 
 
 def _curve(path, finals_by_epoch):
@@ -54,23 +55,9 @@ def test_fewer_than_three_finished_seeds_need_consent_and_are_provisional(tmp_pa
         median_seed("paper-dense", tmp_path / "empty")
 
 
-def test_the_shipped_median_is_the_runs_last_epoch_actor_from_its_checkpoint(tmp_path):
+def test_the_shipped_median_is_the_runs_last_epoch_actor_from_its_checkpoint(tmp_path, tiny_recipe_settings):
     base = recipes.load_recipe("paper-sparse")
-    tiny = dict(
-        epochs=2,
-        cycles_per_epoch=1,
-        episodes_per_cycle=2,
-        episode_steps=50,
-        learning_starts=100,
-        buffer_size=3000,
-        val_trials=2,
-        val_standard_episodes=2,
-        eval_every=1,
-        keep_top=1,
-        batch_size=32,
-        hidden=[32, 32],
-        compile=False,
-    )
+    tiny = dict(tiny_recipe_settings, epochs=2)
     rec = recipes.Recipe("tiny-sparse", "a 2-epoch paper-sparse", {**base.settings, **tiny})
     runs, ckpt, training, policies = (tmp_path / d for d in ("runs", "ckpt", "training", "policies"))
     train_recipe(rec, 0, runs_root=runs, progress=False, checkpoints=ckpt)

@@ -130,7 +130,7 @@ def test_cli_recipe_errors_exit_2_with_one_line(capsys, tmp_path):
         assert len(err.strip().splitlines()) == 1, (argv, err)
 
 
-def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys):
+def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys, tiny_recipe_settings):
     base = recipes.load_recipe("efold-best")
     r = recipes.Recipe(
         base.name,
@@ -138,21 +138,7 @@ def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys
         base.settings,
         (recipes.Stage(2, {"drop_fails": True}), recipes.Stage(3, {"learning_rate": 1e-4})),
     )
-    ov = dict(
-        epochs=3,
-        cycles_per_epoch=1,
-        episodes_per_cycle=2,
-        episode_steps=50,
-        learning_starts=100,
-        buffer_size=3000,
-        val_trials=2,
-        val_standard_episodes=2,
-        eval_every=1,
-        keep_top=1,
-        batch_size=32,
-        hidden=(32, 32),
-        compile=False,
-    )
+    ov = dict(tiny_recipe_settings, epochs=3)
     res = train_recipe(r, 4, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path / "ckpt")
     name = run_name(recipes.config(r, 4, 1, ov))
     assert res.epochs == 3 and name.startswith("efold-best-") and name.endswith("-seed4")

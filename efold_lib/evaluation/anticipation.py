@@ -248,12 +248,20 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def report_markdown(result: dict[str, Any]) -> str:
-    """``anticipation.md``: the command and machine, :func:`markdown`'s tables and the targets of the candidate."""
+    """``anticipation.md``: the command and machine, :func:`markdown`'s tables, the targets of the candidate and
+    every policy against every target."""
     machine = result.get("machine") or {}
     where = ", ".join(
         f"{machine[k]} CPUs" if k == "cpu_count" else str(machine[k])
         for k in ("platform", "cpu_count", "utc")
         if k in machine
+    )
+    head = (
+        f"# Anticipation comparison\n\n`{result.get('command', '')}`"
+        + (f" on {where}" if where else "")
+        + "\n\nTable II cells: wrapped MSE (rad^2) / latency L (steps, negative = lag) / saturation (%). Motions: "
+        "MSE / best-fit delay of the block behind the goal (steps). Settling: 5 % band, steps from the onset; '-' = "
+        "some trial did not settle.\n\n"
     )
     rows = []
     for key, t in result.get("targets", {}).items():
@@ -261,7 +269,8 @@ def report_markdown(result: dict[str, Any]) -> str:
             rows.append(f"| {key} | {_shown(t['value'])} | {t['target']} | {'met' if t['met'] else 'not met'} |")
     cand = result.get("targets", {}).get("candidate", "?")
     return (
-        _report_head(result, where)
+        head
+        + markdown(result)
         + f"\nTargets for `{cand}`:\n\n| target | value | wanted | |\n|---|---|---|---|\n"
         + "\n".join(rows)
         + "\n"
@@ -298,14 +307,3 @@ def _targets_matrix(result: dict[str, Any]) -> str:
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     lines.append("| targets met | " + " | ".join(str(sum(t["met"] for t in checked[p].values())) for p in names) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _report_head(result: dict[str, Any], where: str) -> str:
-    return (
-        f"# Anticipation comparison\n\n`{result.get('command', '')}`"
-        + (f" on {where}" if where else "")
-        + "\n\n"
-        + "Table II cells: wrapped MSE (rad^2) / latency L (steps, negative = lag) / saturation (%). Motions: MSE / "
-        "best-fit delay of the block behind the goal (steps). Settling: 5 % band, steps from the onset; '-' = some "
-        "trial did not settle.\n\n" + markdown(result)
-    )

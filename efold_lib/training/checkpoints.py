@@ -252,3 +252,25 @@ def restore(model: Any, venv: VecNormalize, payload: dict[str, Any]) -> dict[str
     model.num_timesteps = int(state["env_steps"])
     model._n_updates = int(state.get("gradient_steps", 0))
     return state
+
+
+def policy_from_checkpoint(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
+    """The deterministic actor stored in a training checkpoint, and the run's state at it (epoch, env steps, ...).
+
+    The file is read weights-only and its digest checked (:func:`read_checkpoint`); the model is built with a
+    small buffer and no compilation, since only its weights and normaliser are read."""
+    import dataclasses
+
+    from efold_lib.training.build import build_model, export_policy, make_vec_env
+
+    payload = read_checkpoint(path)
+    cfg = TrainConfig.from_json(json.loads(payload["config"]))
+    build_cfg = dataclasses.replace(cfg, buffer_size=1000, compile=False, precision="fp32")
+    venv = make_vec_env(build_cfg)
+    try:
+        model = build_model(build_cfg, venv)
+        state = restore(model, venv, payload)
+        policy = export_policy(model, venv, cfg)
+    finally:
+        venv.close()
+    return policy, state

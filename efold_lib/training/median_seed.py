@@ -19,12 +19,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import re
-import shutil
 from pathlib import Path
 from typing import Any
 
+from efold_lib.common import replace_dir
 from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
 from efold_lib.recipes import Recipe, load_recipe
 
@@ -58,7 +57,9 @@ class MedianChoice:
 
     @property
     def run(self) -> str:
-        return f"{self.recipe}-seed{self.seed}"
+        from efold_lib.training.names import run_name
+
+        return run_name({"recipe": self.recipe, "seed": self.seed, "overrides": {}})
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -74,14 +75,14 @@ class MedianChoice:
         }
 
 
-def _last_validated(path: Path) -> tuple[int, float | None]:
-    """(last epoch in the curve, success@0.1 of its last validated row or ``None``)."""
+def _last_validated(path: Path) -> tuple[int, dict[str, str] | None]:
+    """(last epoch in the curve, its last validated row or ``None``)."""
     last_epoch, final = 0, None
     with path.open(newline="") as fh:
         for row in csv.DictReader(fh):
             last_epoch = max(last_epoch, int(float(row["epoch"])))
             if row.get("success_01", "") != "":
-                final = float(row["success_01"])
+                final = row
     return last_epoch, final
 
 
@@ -104,7 +105,7 @@ def seed_finals(
         seed = int(m.group(1))
         last, final = _last_validated(path)
         if last >= epochs and final is not None:
-            finals[seed] = final
+            finals[seed] = float(final["success_01"])
         else:
             unfinished[seed] = last
     return finals, unfinished, epochs
@@ -130,29 +131,6 @@ def median_seed(
     return MedianChoice(name, seed, finals, unfinished, epochs)
 
 
-def policy_from_checkpoint(path: str | Path) -> tuple[Any, dict[str, Any]]:
-    """The deterministic actor stored in a training checkpoint, and its sidecar metadata (as training writes it).
-
-    The file is read weights-only and its digest checked (:func:`efold_lib.training.checkpoints.read_checkpoint`).
-    """
-    from efold_lib.training.build import build_model, export_policy, make_vec_env
-    from efold_lib.training.checkpoints import read_checkpoint, restore
-    from efold_lib.training.config import TrainConfig
-
-    payload = read_checkpoint(path)
-    cfg = TrainConfig.from_json(json.loads(payload["config"]))
-    # only the weights and the normaliser are needed: a small buffer and no compilation
-    build_cfg = dataclasses.replace(cfg, buffer_size=1000, compile=False, precision="fp32")
-    venv = make_vec_env(build_cfg)
-    try:
-        model = build_model(build_cfg, venv)
-        state = restore(model, venv, payload)
-        policy = export_policy(model, venv, cfg)
-    finally:
-        venv.close()
-    return policy, state
-
-
 def ship_median(
     recipe: str | Recipe,
     name: str,
@@ -161,11 +139,12 @@ def ship_median(
     policies: str | Path = POLICIES_DIR,
     allow_fewer: bool = False,
 ) -> tuple[Path, MedianChoice]:
-    """Choose ``recipe``'s median seed and write its last-epoch actor to ``<policies>/<name>/`` (atomically: a
-    temporary folder renamed into place). The sidecar holds the training metadata plus ``selection``
+    """Choose ``recipe``'s median seed and write its last-epoch actor to ``<policies>/<name>/``
+    (:func:`efold_lib.common.replace_dir`). The sidecar holds the training metadata plus ``selection``
     (:meth:`MedianChoice.to_json`)."""
     from efold_lib.policies import save_policy
     from efold_lib.staged import CHECKPOINTS_DIR
+    from efold_lib.training.checkpoints import policy_from_checkpoint
     from efold_lib.training.config import TrainConfig
     from efold_lib.training.loop import sidecar_meta
 
@@ -179,22 +158,14 @@ def ship_median(
     if int(state["epoch"]) != choice.epochs:
         raise ValueError(f"{ckpt} is at epoch {state['epoch']}, not the recipe's last epoch {choice.epochs}")
     cfg = TrainConfig.from_json(json.loads((ckpt.parent / "config.json").read_text()))
-    with (Path(training) / f"{choice.run}.csv").open(newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if r.get("success_01", "") != ""]
-    meta = sidecar_meta(cfg, state, {k: float(v) for k, v in rows[-1].items() if _is_number(v)})
-    meta["checkpoint"] = f"data/checkpoints/{choice.run}/checkpoint.pt (epoch {state['epoch']})"
+    _, row = _last_validated(Path(training) / f"{choice.run}.csv")
+    meta = sidecar_meta(cfg, state, {k: float(v) if _is_number(v) else v for k, v in (row or {}).items()})
     meta["selection"] = choice.to_json()
     meta["name"] = name
     meta["ship_command"] = f"python -m efold_lib ship-median --recipe {choice.recipe} --name {name}" + (
         " --allow-fewer" if choice.provisional else ""
     )  # after `command` has trained every seed
-    dest = Path(policies) / name
-    tmp = Path(policies) / f".{name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_policy(policy, tmp, meta)
-    shutil.rmtree(dest, ignore_errors=True)
-    os.replace(tmp, dest)
-    return dest, choice
+    return replace_dir(Path(policies) / name, lambda tmp: save_policy(policy, tmp, meta)), choice
 
 
 def _is_number(v: str) -> bool:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+from efold_lib.common import replace_dir
 from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
 from efold_lib.training.config import PROGRESS, TrainConfig
 from efold_lib.training.loop import train
@@ -93,14 +93,7 @@ def ship(run_dir: str | Path, name: str, which: str = "best") -> Path:
     src = run_dir / which
     if not (src / "policy.json").exists():
         raise FileNotFoundError(f"{src} has no exported policy")
-    dest = POLICIES_DIR / name
-    tmp = POLICIES_DIR / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
-    if dest.exists():
-        shutil.rmtree(dest)
-    os.replace(tmp, dest)
+    dest = replace_dir(POLICIES_DIR / name, lambda tmp: shutil.copytree(src, tmp))
     ship_curve(run_dir)
     return dest
 
