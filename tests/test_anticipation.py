@@ -154,7 +154,8 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
     env.close()
 
 
-def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys):
+@pytest.mark.parametrize("recipe", ["efold-anticipate", "efold-anticipate-gain"])
+def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
     from efold_lib.staged import train_recipe
 
     ov = dict(
@@ -171,17 +172,19 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         keep_top=1,
         compile=False,
     )
-    res = train_recipe("efold-anticipate", 1, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path)
+    res = train_recipe(recipe, 1, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path)
     assert res.epochs == 1
     assert "widened: actor.mu.0.weight" in capsys.readouterr().out
     pol = load_policy_dir(res.run_dir / "policy")
     assert pol.goal_dim == 8
     meta = json.loads((res.run_dir / "policy" / "policy.json").read_text())["metadata"]
-    parent = recipes.load_recipe("efold-anticipate").settings["init_from"]
+    parent = recipes.load_recipe(recipe).settings["init_from"]
     assert meta["config"]["goal_rate"] is True and meta["config"]["init_from"] == parent
+    gain = recipes.load_recipe(recipe).settings["goal_rate_gain"]
+    assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
-        train_recipe("efold-anticipate", 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
+        train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
 
 
 def test_the_safety_layer_sends_the_goals_rate():
@@ -388,3 +391,91 @@ def test_her_relabelled_goals_freeze_or_follow_the_blocks_own_path(motion):
         moved += not np.array_equal(next_goal[i], goal[i])
     assert (moved > 40) if motion else (moved == 0)
     venv.close()
+
+
+def _effective_rate_column(model) -> np.ndarray:
+    """The actor's first-layer weights on the goal's rate as the network applies them (gain folded in)."""
+    from efold_lib.training.warmstart import RATE_INPUT
+
+    gain = model.actor.features_extractor.rate_gain
+    return gain * model.actor.mu[0].weight.detach().numpy()[:, RATE_INPUT].copy()
+
+
+def test_the_rate_gain_is_the_same_function_whose_rate_weights_learn_gain_times_faster():
+    """``goal_rate_gain`` reparametrises the rate's first-layer weights as ``gain * w``: with ``w`` divided by the
+    gain, the networks, the rollout's NumPy actor and the exported policy act exactly as at gain 1; one Adam step of
+    the same loss then moves every other weight alike and the rate's (effective) weights ``gain`` times as far."""
+    import torch as th
+
+    from efold_lib.training.build import build_model, export_policy, make_vec_env
+    from efold_lib.training.warmstart import RATE_INPUT
+
+    gain = 10.0
+    models, venvs = [], []
+    for g in (1.0, gain):
+        cfg = _anticipate_cfg(compile=False, goal_rate_gain=g, init_from="")
+        venvs.append(make_vec_env(cfg))
+        models.append(build_model(cfg, venvs[-1]))
+    m1, mg = models
+    state = {k: v.clone() for k, v in m1.policy.state_dict().items()}
+    for k in state:  # the rate's column of every first layer (actor, critic, both targets) divided by the gain
+        if k.endswith(("mu.0.weight", "qf0.0.weight")):
+            state[k][:, RATE_INPUT] /= gain
+    rng = np.random.default_rng(3)
+    with th.no_grad():  # a rate column that matters, in both models
+        col = th.as_tensor(rng.normal(0.0, 0.3, m1.actor.mu[0].weight.shape[0]), dtype=th.float32)
+    state1 = m1.policy.state_dict()
+    state1["actor.mu.0.weight"][:, RATE_INPUT] = col
+    state["actor.mu.0.weight"][:, RATE_INPUT] = col / gain
+    m1.policy.load_state_dict(state1)
+    mg.policy.load_state_dict(state)
+    for m in models:
+        m.invalidate_numpy_actor()
+    np.testing.assert_allclose(_effective_rate_column(mg), _effective_rate_column(m1), rtol=1e-6, atol=1e-7)
+
+    obs = {
+        "observation": rng.normal(size=(16, 61)).astype(np.float32),
+        "achieved_goal": rng.normal(size=(16, 8)).astype(np.float32),
+        "desired_goal": rng.normal(size=(16, 8)).astype(np.float32),
+    }
+    t_obs = {k: th.as_tensor(v) for k, v in obs.items()}
+    with th.no_grad():
+        a1, ag = m1.actor(t_obs).numpy(), mg.actor(t_obs).numpy()
+    np.testing.assert_allclose(ag, a1, atol=1e-5)
+    assert np.abs(a1).max() > 0.05  # the test means something: actions that are not all zero
+    np.testing.assert_allclose(mg.predict(obs)[0], m1.predict(obs)[0], atol=1e-5)  # the rollout's NumPy actor
+    cfg_g = _anticipate_cfg(compile=False, goal_rate_gain=gain, init_from="")
+    cfg_1 = _anticipate_cfg(compile=False, init_from="")
+    p1, pg = export_policy(m1, venvs[0], cfg_1), export_policy(mg, venvs[1], cfg_g)
+    w1, wg = p1.actor.layers()[0].weight.detach().numpy(), pg.actor.layers()[0].weight.detach().numpy()
+    np.testing.assert_allclose(wg, w1, rtol=1e-5, atol=1e-7)  # the exported policy has the gain folded in
+
+    before = {id(m): _effective_rate_column(m) for m in models}
+    others = {}
+    for m in models:  # one Adam step of the same actor loss on the same batch
+        loss = -m.critic.q1_forward(t_obs, m.actor(t_obs)).mean()
+        m.actor.optimizer.zero_grad()
+        loss.backward()
+        m.actor.optimizer.step()
+        w = m.actor.mu[0].weight.detach().numpy()
+        others[id(m)] = np.delete(w, RATE_INPUT, axis=1)
+    np.testing.assert_allclose(others[id(mg)], others[id(m1)], atol=1e-6)
+    d1 = _effective_rate_column(m1) - before[id(m1)]
+    dg = _effective_rate_column(mg) - before[id(mg)]
+    moved = np.abs(d1) > 1e-7
+    assert moved.sum() > 100
+    ratio = dg[moved] / d1[moved]
+    # Adam's step is lr * m / (sqrt(v) + eps): the gain cancels in m / sqrt(v) except where eps is comparable
+    assert np.median(ratio) == pytest.approx(gain, rel=1e-3)
+    assert np.mean(np.abs(ratio - gain) < 0.05 * gain) > 0.8 and ratio.min() > 0.5 * gain
+    for v in venvs:
+        v.close()
+
+
+def test_the_rate_gain_is_checked():
+    with pytest.raises(ValueError, match="goal_rate_gain"):
+        _anticipate_cfg(goal_rate_gain=0.0).validate()
+    with pytest.raises(ValueError, match="goal_rate_gain"):
+        _anticipate_cfg(goal_rate_gain=float("nan")).validate()
+    with pytest.raises(ValueError, match="needs goal_rate"):
+        _anticipate_cfg(goal_rate_gain=10.0, goal_rate=False).validate()

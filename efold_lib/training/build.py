@@ -94,7 +94,12 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         gradient_steps=cfg.gradient_steps_per_cycle,
         replay_buffer_class=GoalMotionHerReplayBuffer if cfg.her_goal_motion else HerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
-        policy_kwargs=dict(net_arch=list(cfg.hidden), features_extractor_class=ObsGoalExtractor),
+        policy_kwargs=dict(
+            net_arch=list(cfg.hidden),
+            features_extractor_class=ObsGoalExtractor,
+            # only where it is used, so the models of runs before the field are built exactly as they were
+            **({"features_extractor_kwargs": {"rate_gain": cfg.goal_rate_gain}} if cfg.goal_rate_gain != 1.0 else {}),
+        ),
         seed=cfg.seed,
         device="cpu",
         verbose=0,
@@ -134,10 +139,14 @@ def export_policy(model: Any, venv: VecNormalize, cfg: TrainConfig) -> Any:
     else:  # DDPG / TD3: mu = Linear, ReLU, ..., Linear, Tanh
         layers = [m for m in actor.mu if isinstance(m, th.nn.Linear)]
     net = MLPActor(layers[0].in_features, layers[-1].out_features, hidden=[m.out_features for m in layers[:-1]])
+    fe = getattr(actor, "features_extractor", None)
+    scale = fe.input_scale() if hasattr(fe, "input_scale") else None
     with th.no_grad():
         for dst, src in zip(net.layers(), layers):
             dst.weight.copy_(src.weight)
             dst.bias.copy_(src.bias)
+        if scale is not None:  # the extractor's input gain, folded into the first layer's columns
+            net.layers()[0].weight.mul_(th.as_tensor(scale, dtype=net.layers()[0].weight.dtype))
     rms_o, rms_g = venv.obs_rms["observation"], venv.obs_rms["desired_goal"]
     eps = venv.epsilon
     return NormalizedMLPPolicy(

@@ -141,6 +141,12 @@ class TrainConfig:
     """Give the policy the end effect's rotational speed: the goals get an eighth entry, the goal's rate and the
     block's own (rad/s; :class:`efold_lib.env.EfoldBlockEnv` ``goal_rate``). HER relabels it with the block's rate,
     so relabelled goals stay consistent. ``False`` (every run before this field) keeps upstream's 7-entry goals."""
+    goal_rate_gain: float = 1.0
+    """With ``goal_rate``: the networks see the goal's rate (normalised and clipped like every input) times this gain
+    (:class:`efold_lib.training.extensions.ObsGoalExtractor`). Under Adam a weight moves about one learning rate per
+    step whatever its input's scale, so a gain of k lets the rate's first-layer weights change the action k times
+    faster than the other inputs' weights do, while every other input learns as before. The exported policy folds
+    the gain into its first layer, so it is an ordinary policy. 1.0 (every run before this field): no gain."""
     init_from: str = ""
     """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
     ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
@@ -250,6 +256,11 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        g = self.goal_rate_gain
+        if not (isinstance(g, (int, float)) and not isinstance(g, bool) and math.isfinite(g) and 0.0 < g <= 1000.0):
+            raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {g!r}")
+        if float(g) != 1.0 and not self.goal_rate:
+            raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):

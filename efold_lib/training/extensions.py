@@ -23,14 +23,32 @@ from efold_lib.env import EfoldBlockEnv
 
 
 class ObsGoalExtractor(BaseFeaturesExtractor):
-    """Feeds ``[observation, desired_goal]`` (61 + 7 = 68 inputs, the paper's layout); drops ``achieved_goal``."""
+    """Feeds ``[observation, desired_goal]`` (61 + 7 = 68 inputs, the paper's layout; 69 with the goal's rate);
+    drops ``achieved_goal``.
 
-    def __init__(self, observation_space: spaces.Dict) -> None:
+    ``rate_gain`` (``TrainConfig.goal_rate_gain``) multiplies the goal's rate, the 69th input, after the normaliser:
+    the same function with the rate's first-layer weights reparametrised as ``gain * w``, so Adam moves them
+    ``gain`` times faster. :meth:`input_scale` gives the per-input factors that the exporter and the rollout's
+    NumPy actor fold into the first layer.
+    """
+
+    def __init__(self, observation_space: spaces.Dict, rate_gain: float = 1.0) -> None:
         dim = observation_space["observation"].shape[0] + observation_space["desired_goal"].shape[0]
         super().__init__(observation_space, features_dim=dim)
+        self.rate_gain = float(rate_gain)
+        if self.rate_gain != 1.0 and observation_space["desired_goal"].shape[0] != 8:
+            raise ValueError("rate_gain needs goals with the rate entry (goal_rate=True)")
+        scale = th.ones(dim)
+        scale[-1] = self.rate_gain
+        self.register_buffer("_scale", scale, persistent=False)
+
+    def input_scale(self) -> np.ndarray | None:
+        """The factor of each input (``None`` when all are 1)."""
+        return None if self.rate_gain == 1.0 else self._scale.numpy().copy()
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([observations["observation"], observations["desired_goal"]], dim=-1)
+        x = th.cat([observations["observation"], observations["desired_goal"]], dim=-1)
+        return x if self.rate_gain == 1.0 else x * self._scale
 
 
 class HumanGoalCurriculum(gymnasium.Wrapper):
@@ -138,6 +156,9 @@ class EfoldDDPG(DDPG):
                 return None
         if not isinstance(self.actor.features_extractor, ObsGoalExtractor):
             return None
+        scale = self.actor.features_extractor.input_scale()
+        if scale is not None:  # the extractor's input gain, folded into the first layer (rows of W^T)
+            layers[0] = ("linear", layers[0][1] * scale[:, None].astype(np.float32), layers[0][2])
         self._np_actor, self._np_actor_version = layers, self._n_updates
         return layers
 
