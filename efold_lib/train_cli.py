@@ -318,7 +318,51 @@ def add_ship_median(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_ship_median)
 
 
+def _ship_selected(args: argparse.Namespace) -> int:
+    from efold_lib.training.checkpoints import CheckpointError
+    from efold_lib.training.select_run import ship_selected
+
+    reference = None if args.reference == "none" else args.reference
+    try:
+        dest, sel = ship_selected(
+            args.run,
+            args.name,
+            reference=reference,
+            trials=args.trials,
+            sinusoid_trials=args.sinusoid_trials,
+            step_trials=args.step_trials,
+            progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError, CheckpointError) as exc:
+        raise CliError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+    print(json.dumps({"policy": str(dest), **sel.to_json()}, indent=2))
+    return 0
+
+
+def add_ship_selected(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "ship-selected",
+        help="ship a run's epoch picked by the selection rule (screen, shortlist 4, rank on selection trials)",
+        description="Apply efold_lib.training.select_run's rule to the committed snapshot data/checkpoints/<run>/ "
+        "(its kept epochs and its last epoch) and write rank 1 to data/policies/<name>/, with the screen and the "
+        "ranking in data/results/selection/.",
+    )
+    p.add_argument("--run", required=True, help="a run with a committed snapshot, e.g. efold-best-seed2")
+    p.add_argument("--name", required=True, help="the policy's name, e.g. best-seed2")
+    p.add_argument(
+        "--reference",
+        default="efold-authors",
+        help="the policy the screen compares against (default efold-authors; 'none': no comparison)",
+    )
+    p.add_argument("--trials", type=int_at_least(1), default=None, help="selection trials of the ranking (default 150)")
+    p.add_argument("--sinusoid-trials", type=int_at_least(1), default=None, help="screen trials per sinusoid (10)")
+    p.add_argument("--step-trials", type=int_at_least(1), default=None, help="screen step trials (default 50)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_ship_selected)
+
+
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``train`` and ``ship-median`` (called by :func:`efold_lib.cli.build_parser`)."""
+    """Register ``train``, ``ship-median`` and ``ship-selected`` (called by :func:`efold_lib.cli.build_parser`)."""
     add_train(sub)
     add_ship_median(sub)
+    add_ship_selected(sub)
