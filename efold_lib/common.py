@@ -19,6 +19,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import tempfile
 from collections.abc import Callable, Mapping
@@ -32,6 +33,7 @@ from efold_lib.paths import REPO_DIR
 
 __all__ = [
     "CONTROL_HZ",
+    "NAME_PATTERN",
     "DT",
     "SCREEN_SEED",
     "SPEED_SEED",
@@ -43,6 +45,7 @@ __all__ = [
     "VALIDATION_SEED",
     "atomic_write",
     "replace_dir",
+    "check_name",
     "finite_or_none",
     "json_safe",
     "json_text",
@@ -92,6 +95,18 @@ def finite_or_none(value: Any) -> float | None:
     except (TypeError, ValueError, OverflowError):
         return None
     return x if math.isfinite(x) else None
+
+
+# --------------------------------------------------------------------------- names
+NAME_PATTERN: str = r"[A-Za-z0-9][A-Za-z0-9._-]*"
+"""A run's or a policy's name: one folder name, letters, digits, '.', '_' and '-' (never a path)."""
+
+
+def check_name(value: Any, what: str) -> str:
+    """``value`` when it is a name of :data:`NAME_PATTERN`; else ``ValueError`` naming ``what`` (``"policy name"``)."""
+    if not isinstance(value, str) or not re.fullmatch(NAME_PATTERN, value):
+        raise ValueError(f"{what} {value!r}: use letters, digits, '.', '_' and '-' only")
+    return value
 
 
 # --------------------------------------------------------------------------- JSON and files

@@ -140,13 +140,11 @@ def export_policy(model: Any, venv: VecNormalize, cfg: TrainConfig) -> Any:
         layers = [m for m in actor.mu if isinstance(m, th.nn.Linear)]
     net = MLPActor(layers[0].in_features, layers[-1].out_features, hidden=[m.out_features for m in layers[:-1]])
     fe = getattr(actor, "features_extractor", None)
-    scale = fe.input_scale() if hasattr(fe, "input_scale") else None
     with th.no_grad():
-        for dst, src in zip(net.layers(), layers):
-            dst.weight.copy_(src.weight)
+        for i, (dst, src) in enumerate(zip(net.layers(), layers)):
+            # the extractor's input gain (TrainConfig.goal_rate_gain) folded into the first layer
+            dst.weight.copy_(fe.folded(src.weight) if i == 0 and hasattr(fe, "folded") else src.weight)
             dst.bias.copy_(src.bias)
-        if scale is not None:  # the extractor's input gain, folded into the first layer's columns
-            net.layers()[0].weight.mul_(th.as_tensor(scale, dtype=net.layers()[0].weight.dtype))
     rms_o, rms_g = venv.obs_rms["observation"], venv.obs_rms["desired_goal"]
     eps = venv.epsilon
     return NormalizedMLPPolicy(

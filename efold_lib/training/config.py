@@ -8,6 +8,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from efold_lib.common import NAME_PATTERN, finite_or_none
+
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 PROGRESS = "progress.csv"
@@ -256,17 +258,17 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        g = self.goal_rate_gain
-        if not (isinstance(g, (int, float)) and not isinstance(g, bool) and math.isfinite(g) and 0.0 < g <= 1000.0):
-            raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {g!r}")
-        if float(g) != 1.0 and not self.goal_rate:
+        g = finite_or_none(self.goal_rate_gain)
+        if g is None or not 0.0 < g <= 1000.0:
+            raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {self.goal_rate_gain!r}")
+        if g != 1.0 and not self.goal_rate:
             raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        if not isinstance(self.init_from, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*|", self.init_from):
+        if not isinstance(self.init_from, str) or not re.fullmatch(f"{NAME_PATTERN}|", self.init_from):
             raise ValueError(f"init_from must be a run name of data/checkpoints/ (or empty), got {self.init_from!r}")
         if not isinstance(self.recipe, str) or not re.fullmatch(r"[a-z0-9][a-z0-9._-]*|", self.recipe):
             raise ValueError(

@@ -28,8 +28,8 @@ class ObsGoalExtractor(BaseFeaturesExtractor):
 
     ``rate_gain`` (``TrainConfig.goal_rate_gain``) multiplies the goal's rate, the 69th input, after the normaliser:
     the same function with the rate's first-layer weights reparametrised as ``gain * w``, so Adam moves them
-    ``gain`` times faster. :meth:`input_scale` gives the per-input factors that the exporter and the rollout's
-    NumPy actor fold into the first layer.
+    ``gain`` times faster. :meth:`folded` gives the first layer's weights with the gain folded in, for the exporter
+    and the rollout's NumPy actor.
     """
 
     def __init__(self, observation_space: spaces.Dict, rate_gain: float = 1.0) -> None:
@@ -42,9 +42,10 @@ class ObsGoalExtractor(BaseFeaturesExtractor):
         scale[-1] = self.rate_gain
         self.register_buffer("_scale", scale, persistent=False)
 
-    def input_scale(self) -> np.ndarray | None:
-        """The factor of each input (``None`` when all are 1)."""
-        return None if self.rate_gain == 1.0 else self._scale.numpy().copy()
+    def folded(self, weight: th.Tensor) -> th.Tensor:
+        """``weight`` (the first layer's, ``(out, inputs)``) as it acts on the unscaled inputs: its columns times the
+        input factors (``weight`` itself at gain 1)."""
+        return weight if self.rate_gain == 1.0 else weight * self._scale
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         x = th.cat([observations["observation"], observations["desired_goal"]], dim=-1)
@@ -138,13 +139,17 @@ class EfoldDDPG(DDPG):
         """The actor's layers as NumPy arrays (``None`` if its layout is not Linear/ReLU/Tanh); cached per update."""
         if self._np_actor is not None and self._np_actor_version == self._n_updates:
             return self._np_actor
+        fe = self.actor.features_extractor
+        if not isinstance(fe, ObsGoalExtractor):
+            return None
         layers: list[tuple[str, Any, Any]] = []
         for m in self.actor.mu:
             if isinstance(m, th.nn.Linear):
+                w = fe.folded(m.weight) if not layers else m.weight  # the extractor's input gain, in the first layer
                 layers.append(
                     (
                         "linear",
-                        m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
+                        w.detach().cpu().numpy().T.astype(np.float32).copy(),
                         m.bias.detach().cpu().numpy().astype(np.float32).copy(),
                     )
                 )
@@ -154,11 +159,6 @@ class EfoldDDPG(DDPG):
                 layers.append(("tanh", None, None))
             else:
                 return None
-        if not isinstance(self.actor.features_extractor, ObsGoalExtractor):
-            return None
-        scale = self.actor.features_extractor.input_scale()
-        if scale is not None:  # the extractor's input gain, folded into the first layer (rows of W^T)
-            layers[0] = ("linear", layers[0][1] * scale[:, None].astype(np.float32), layers[0][2])
         self._np_actor, self._np_actor_version = layers, self._n_updates
         return layers
 

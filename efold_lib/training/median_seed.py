@@ -23,7 +23,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from efold_lib.common import replace_dir
+from efold_lib.common import check_name, replace_dir
 from efold_lib.paths import POLICIES_DIR, TRAINING_DIR
 from efold_lib.recipes import Recipe, load_recipe
 
@@ -148,8 +148,7 @@ def ship_median(
     from efold_lib.training.config import TrainConfig
     from efold_lib.training.loop import sidecar_meta
 
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
-        raise ValueError(f"policy name {name!r}: use letters, digits, '.', '_' and '-' only")
+    check_name(name, "policy name")
     choice = median_seed(recipe, training, allow_fewer=allow_fewer)
     ckpt = Path(checkpoints or CHECKPOINTS_DIR) / choice.run / "checkpoint.pt"
     if not ckpt.exists():

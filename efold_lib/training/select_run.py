@@ -22,11 +22,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from pathlib import Path
 from typing import Any
 
-from efold_lib.common import replace_dir, write_json
+from efold_lib.common import check_name, replace_dir, write_json
 from efold_lib.paths import POLICIES_DIR, RESULTS_DIR
 
 RULE: str = (
@@ -80,8 +79,7 @@ class Selection:
 def _snapshot(run: str, checkpoints: Path | None) -> Path:
     from efold_lib.staged import CHECKPOINTS_DIR
 
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", run):
-        raise ValueError(f"run name {run!r}: use letters, digits, '.', '_' and '-' only")
+    check_name(run, "run name")
     snap = Path(checkpoints or CHECKPOINTS_DIR) / run
     if not (snap / "checkpoint.pt").exists():
         raise FileNotFoundError(f"{snap / 'checkpoint.pt'} not found: snapshot the run first (snapshot_run)")
@@ -182,8 +180,7 @@ def ship_selected(
     from efold_lib.common import machine_info
     from efold_lib.policies import save_policy
 
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
-        raise ValueError(f"policy name {name!r}: use letters, digits, '.', '_' and '-' only")
+    check_name(name, "policy name")
     sel, screen, cands = select_run(
         run,
         reference,
