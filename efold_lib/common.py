@@ -75,6 +75,13 @@ SPEED_SEED: int = 60_000
 SUCCESS_THRESHOLDS: tuple[float, float] = (0.1, 0.05)
 """Rotation errors (rad) under which a goal counts as achieved in the recorded success rates: upstream's
 0.1 rad and the dense reward's 0.05 rad."""
+MAX_LEAD: float = 0.5
+"""Largest offset (rad) any lead puts between a goal and where it is predicted to be: the teleoperation layer's
+command prediction (``SafetyConfig.max_lead``), the lead predictor (``LeadPolicy``) and the env's reward lead
+(``reward_lead_s``). A one-step rate spike (a step goal) moves a led goal at most this far."""
+MAX_REWARD_LEAD_S: float = 1.0
+"""Largest reward lead (s; ``reward_lead_s`` of the env and of ``TrainConfig``): 25 control steps, more than any
+policy here trails a goal."""
 
 
 # --------------------------------------------------------------------------- policies of the tables
@@ -107,6 +114,16 @@ def check_name(value: Any, what: str) -> str:
     if not isinstance(value, str) or not re.fullmatch(NAME_PATTERN, value):
         raise ValueError(f"{what} {value!r}: use letters, digits, '.', '_' and '-' only")
     return value
+
+
+def check_reward_lead(value: Any, goal_rate: bool) -> float:
+    """``value`` as a reward lead (s, in ``[0, MAX_REWARD_LEAD_S]``; it needs the goal's rate); else ``ValueError``."""
+    lead = finite_or_none(value)
+    if lead is None or not 0.0 <= lead <= MAX_REWARD_LEAD_S:
+        raise ValueError(f"reward_lead_s must be a number in [0, {MAX_REWARD_LEAD_S:g}] s, got {value!r}")
+    if lead > 0 and not goal_rate:
+        raise ValueError("reward_lead_s leads the goal along its rate: it needs goal_rate")
+    return float(lead)
 
 
 # --------------------------------------------------------------------------- JSON and files

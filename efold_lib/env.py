@@ -71,6 +71,13 @@ puts them 2 pi apart):
   public HER recipe's critic clip ``[-1/(1-gamma), 0]``; with the defaults the clip cuts the returns of
   states more than about 1 rad from the goal to the same value, and the bonus's positive returns to 0.
 
+With ``reward_lead_s = tau > 0`` (it needs ``goal_rate``) both rewards score the block against the goal *led*
+along its rate: the goal quaternion turned about the world z axis by ``clip(tau * desired_goal[7], +-MAX_LEAD)``
+(``MAX_LEAD`` = 0.5 rad, :mod:`efold_lib.common`), where the goal is expected to be ``tau`` seconds on. The
+reward then pays for being where the operator is going, which only a policy that reads the rate can earn. A
+relabelled goal's rate is the block's own, so HER's goals are led the same way. ``info["rotation_error"]`` and
+``is_success`` still compare with the goal itself. The default 0 is the paper's reward.
+
 With ``drop_fails=True`` a block whose achieved-goal z is below ``drop_height`` scores as the
 largest error, ``d = pi``, whatever the goal: ``-1`` (sparse) or ``-k pi`` (dense, no bonus). The
 rule reads the achieved goal alone (its position is within a few mm of the centre site that drop
@@ -110,9 +117,9 @@ import numpy as np
 from gymnasium.utils import EzPickle
 
 from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
-from efold_lib.common import SUCCESS_THRESHOLDS, finite_or_none
+from efold_lib.common import MAX_LEAD, SUCCESS_THRESHOLDS, check_reward_lead, finite_or_none
 from efold_lib.rotations import _distance_scalar as _distance_scalar
-from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, world_z_rate
+from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, turn_about_z, world_z_rate
 from efold_lib.rotations import quat_yaw as quat_yaw
 from efold_lib.rotations import rotation_distance as rotation_distance
 from efold_lib.rotations import wrap_angle as wrap_angle
@@ -172,6 +179,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             (0, pi); default 0.1, upstream's ``rotation_threshold``. A smaller one (0.05) asks for precision.
         goal_rate: append the goal's and the block's rotational speed (rad/s) to the goals (8 entries, see the
             module docstring); default False, upstream's 7-entry goals.
+        reward_lead_s: score the rewards against the goal led ``reward_lead_s`` seconds along its rate (see the
+            module docstring), in ``[0, MAX_REWARD_LEAD_S]``; needs ``goal_rate``. Default 0: the goal itself.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -193,6 +202,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         drop_fails: bool = False,
         sparse_threshold: float = SPARSE_THRESHOLD,
         goal_rate: bool = False,
+        reward_lead_s: float = 0.0,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -220,6 +230,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {sparse_threshold!r}")
         self.sparse_threshold = thr
         self.goal_rate = bool(goal_rate)
+        self.reward_lead_s = check_reward_lead(reward_lead_s, self.goal_rate)
         self._rate_given: float | None = None
         self._prev_goal_angle = 0.0
         self._goal_angle = 0.0
@@ -253,6 +264,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             drop_fails,
             sparse_threshold,
             goal_rate,
+            reward_lead_s,
         )
         self._t = 0
         self._angle = 0.0
@@ -321,12 +333,13 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
 
     # ------------------------------------------------------------------ rewards
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any = None) -> np.ndarray:
-        """Reward for (batches of) achieved and desired goals, ``(..., 7)`` each; see the module docstring."""
+        """Reward for (batches of) achieved and desired goals, ``(..., 7)`` each (``(..., 8)`` with ``goal_rate``;
+        the desired goal's rate is read only with ``reward_lead_s``); see the module docstring."""
         ag, dg = np.asarray(achieved_goal), np.asarray(desired_goal)
         if ag.ndim == 1 and dg.ndim == 1:  # one goal: the same float math as env.step, bit for bit
-            d1 = _distance_scalar(ag[3:7].astype(np.float64), dg[3:7].astype(np.float64))
+            d1 = _distance_scalar(ag[3:7].astype(np.float64), self._reward_goal_quat(dg))
             return self._reward_of_distance(d1, float(ag[2]))
-        d = rotation_distance(ag[..., 3:7], dg[..., 3:7])
+        d = rotation_distance(ag[..., 3:7], self._reward_goal_quat(dg))
         if self.drop_fails:  # heights compared in float64, as the one-goal path does (a float32 buffer rounds)
             d = np.where(np.asarray(ag[..., 2], dtype=np.float64) < self.drop_height, np.pi, d)
         if self.reward == "sparse":
@@ -334,6 +347,17 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         else:
             r = -self.dense_scale * d + self.dense_bonus * (d < DENSE_THRESHOLD)
         return r if r.ndim else float(r)
+
+    def _reward_goal_quat(self, desired_goal: np.ndarray) -> np.ndarray:
+        """The orientation(s) the reward scores against: the goal's, or with ``reward_lead_s`` the goal led along
+        its rate (float64, ``(..., 4)``)."""
+        q = np.asarray(desired_goal[..., 3:7], dtype=np.float64)
+        if not self.reward_lead_s:
+            return q
+        if desired_goal.shape[-1] != 8:
+            raise ValueError("reward_lead_s reads the goal's rate: desired goals need 8 entries (goal_rate)")
+        rate = np.asarray(desired_goal[..., 7], dtype=np.float64)
+        return turn_about_z(q, np.clip(self.reward_lead_s * rate, -MAX_LEAD, MAX_LEAD))
 
     def _reward_of_distance(self, d: float, z: float) -> float:
         """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad) and the block's z (m)."""
@@ -493,6 +517,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             logger.warning(
                 "MuJoCo diverged at step %d (warnings bad qacc/qpos/qvel: %s); the episode ends.", self._t, counts
             )
+        step_desired = self._desired_goal()  # the goal (and rate) the action ran with, as the last observation showed
         obs = self._get_obs()
         achieved = obs["achieved_goal"][:7]
         step_goal, step_goal_angle = self.goal, self._goal_angle
@@ -501,7 +526,10 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._yaw = yaw
         dropped = (not diverged) and self.block_height < self.drop_height
         dist = _distance_scalar(achieved[3:], step_goal[3:])
-        reward = self._reward_of_distance(dist, float(achieved[2]))
+        reward_dist = dist
+        if self.reward_lead_s:
+            reward_dist = _distance_scalar(achieved[3:], self._reward_goal_quat(step_desired))
+        reward = self._reward_of_distance(reward_dist, float(achieved[2]))
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:
             self._goal_from_source(self._t)
@@ -637,7 +665,7 @@ def make_env(
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
     ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``,
-    ``sparse_threshold``, ``goal_rate``).
+    ``sparse_threshold``, ``goal_rate``, ``reward_lead_s``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

@@ -19,6 +19,16 @@ def z_quat(angle: float | np.ndarray) -> np.ndarray:
     return np.stack([np.cos(half), zeros, zeros, np.sin(half)], axis=-1)
 
 
+def turn_about_z(quat: np.ndarray, angle: float | np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) turned by ``angle`` rad about the world z axis: ``z_quat(angle) * quat``
+    (vectorised over the last axis of ``quat`` and broadcast against ``angle``)."""
+    q = np.asarray(quat, dtype=np.float64)
+    half = 0.5 * np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(half), np.sin(half)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], axis=-1)
+
+
 def quat_yaw(quat: np.ndarray) -> np.ndarray:
     """z angle (yaw, rad, in (-pi, pi]) of unit quaternions (w, x, y, z) (vectorised over the last axis)."""
     q = np.asarray(quat, dtype=np.float64)

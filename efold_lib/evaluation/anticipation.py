@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.common import DT, finite_or_none
+from efold_lib.common import DT, MAX_LEAD, finite_or_none
 from efold_lib.env import quat_yaw, z_quat
 from efold_lib.evaluation.protocols import sinusoid_protocol, step_protocol
 from efold_lib.evaluation.rollouts import rollout
@@ -33,8 +33,6 @@ from efold_lib.evaluation.trials import resolve_policy
 from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.metrics import saturation_pct, wrap_angle
 
-MAX_LEAD: float = 0.5
-"""Largest lead (rad) the lead predictor adds, as the teleoperation safety layer's ``max_lead``."""
 ANTICIPATE_SEED: int = 70_000
 """First seed of the motion suite's trials (apart from the tables' and the speed test's)."""
 

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from efold_lib.common import MAX_LEAD
 from efold_lib.goals import DT
 
 __all__ = ["SafetyConfig", "SafetyLayer", "SafetyOutput", "validate_command"]
@@ -99,7 +100,7 @@ class SafetyConfig:
     """Command prediction: the goal leads the command by this many seconds along its estimated velocity (0: off)."""
     lead_window: int = 4
     """Fresh commands in the least-squares line that estimates the command's velocity (>= 2)."""
-    max_lead: float = 0.5
+    max_lead: float = MAX_LEAD
     """Cap of the prediction's offset from the command (rad)."""
     leash: float = 0.0
     """Goal leash: the goal sent is at most this far from the block's angle (rad; 0: off)."""

@@ -56,13 +56,16 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
     """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``,
-    ``sparse_threshold``)."""
-    return {
+    ``sparse_threshold``, and ``reward_lead_s`` where it is set, so a run before that field compares equal)."""
+    kw: dict[str, float] = {
         "dense_scale": float(cfg.dense_scale),
         "dense_bonus": float(cfg.dense_bonus),
         "drop_fails": bool(cfg.drop_fails),
         "sparse_threshold": float(cfg.sparse_threshold),
     }
+    if cfg.reward_lead_s:
+        kw["reward_lead_s"] = float(cfg.reward_lead_s)
+    return kw
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
@@ -106,7 +109,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
     )
     if cfg.algo == "ddpg":
         # the reward's range, from a local env (the training env may be remote)
-        base = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, **reward_kwargs(cfg))
+        base = make_env(reward=cfg.reward, max_steps=cfg.episode_steps, goal_rate=cfg.goal_rate, **reward_kwargs(cfg))
         q_clip = q_clip_for(cfg, base)
         base.close()
         n_act = venv.action_space.shape[0]

@@ -8,7 +8,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from efold_lib.common import NAME_PATTERN, finite_or_none
+from efold_lib.common import NAME_PATTERN, check_reward_lead, finite_or_none
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -149,6 +149,11 @@ class TrainConfig:
     step whatever its input's scale, so a gain of k lets the rate's first-layer weights change the action k times
     faster than the other inputs' weights do, while every other input learns as before. The exported policy folds
     the gain into its first layer, so it is an ordinary policy. 1.0 (every run before this field): no gain."""
+    reward_lead_s: float = 0.0
+    """With ``goal_rate``: score the reward against the goal led this many seconds along its rate (the env's
+    ``reward_lead_s``; a relabelled goal is led by the block's own rate), so being where the goal is going pays and
+    the rate becomes worth reading. The validation still scores the goal itself. 0.0 (every run before this field):
+    the paper's reward. A resume with another value re-scores the restored buffer's stored rewards."""
     init_from: str = ""
     """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
     ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
@@ -263,6 +268,7 @@ class TrainConfig:
             raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {self.goal_rate_gain!r}")
         if g != 1.0 and not self.goal_rate:
             raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
+        check_reward_lead(self.reward_lead_s, self.goal_rate)
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
