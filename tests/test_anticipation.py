@@ -154,7 +154,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
     env.close()
 
 
-@pytest.mark.parametrize("recipe", ["efold-anticipate", "efold-anticipate-gain"])
+@pytest.mark.parametrize("recipe", ["efold-anticipate", "efold-anticipate-gain", "efold-anticipate-lead"])
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
     from efold_lib.staged import train_recipe
 
@@ -182,6 +182,7 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     assert meta["config"]["goal_rate"] is True and meta["config"]["init_from"] == parent
     gain = recipes.load_recipe(recipe).settings["goal_rate_gain"]
     assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
+    assert meta["config"]["reward_lead_s"] == (0.12 if recipe.endswith("lead") else 0.0)
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
