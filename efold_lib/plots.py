@@ -72,6 +72,7 @@ POLICY_COLOURS: dict[str, str] = {
     "best": "#1f77b4",
     "best+lead0.24": "#2ca02c",
     "anticipate": "#d62728",
+    "anticipate-lead": "#9467bd",
     "efold-authors": "#8c564b",
 }
 
