@@ -350,14 +350,13 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
 
     def _reward_goal_quat(self, desired_goal: np.ndarray) -> np.ndarray:
         """The orientation(s) the reward scores against: the goal's, or with ``reward_lead_s`` the goal led along
-        its rate (float64, ``(..., 4)``)."""
-        q = np.asarray(desired_goal[..., 3:7], dtype=np.float64)
+        its rate (``(..., 4)``; the distance functions read it in float64 either way)."""
         if not self.reward_lead_s:
-            return q
+            return desired_goal[..., 3:7]
         if desired_goal.shape[-1] != 8:
             raise ValueError("reward_lead_s reads the goal's rate: desired goals need 8 entries (goal_rate)")
         rate = np.asarray(desired_goal[..., 7], dtype=np.float64)
-        return turn_about_z(q, np.clip(self.reward_lead_s * rate, -MAX_LEAD, MAX_LEAD))
+        return turn_about_z(desired_goal[..., 3:7], np.clip(self.reward_lead_s * rate, -MAX_LEAD, MAX_LEAD))
 
     def _reward_of_distance(self, d: float, z: float) -> float:
         """:meth:`compute_reward` of one step from its rotation distance ``d`` (rad) and the block's z (m)."""
@@ -517,7 +516,6 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             logger.warning(
                 "MuJoCo diverged at step %d (warnings bad qacc/qpos/qvel: %s); the episode ends.", self._t, counts
             )
-        step_desired = self._desired_goal()  # the goal (and rate) the action ran with, as the last observation showed
         obs = self._get_obs()
         achieved = obs["achieved_goal"][:7]
         step_goal, step_goal_angle = self.goal, self._goal_angle
@@ -527,8 +525,8 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         dropped = (not diverged) and self.block_height < self.drop_height
         dist = _distance_scalar(achieved[3:], step_goal[3:])
         reward_dist = dist
-        if self.reward_lead_s:
-            reward_dist = _distance_scalar(achieved[3:], self._reward_goal_quat(step_desired))
+        if self.reward_lead_s:  # the goal and rate the action ran with: the goal has not moved on yet
+            reward_dist = _distance_scalar(achieved[3:], self._reward_goal_quat(self._desired_goal()))
         reward = self._reward_of_distance(reward_dist, float(achieved[2]))
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:

@@ -56,16 +56,14 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
     """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``,
-    ``sparse_threshold``, and ``reward_lead_s`` where it is set, so a run before that field compares equal)."""
-    kw: dict[str, float] = {
+    ``sparse_threshold``, ``reward_lead_s``)."""
+    return {
         "dense_scale": float(cfg.dense_scale),
         "dense_bonus": float(cfg.dense_bonus),
         "drop_fails": bool(cfg.drop_fails),
         "sparse_threshold": float(cfg.sparse_threshold),
+        "reward_lead_s": float(cfg.reward_lead_s),
     }
-    if cfg.reward_lead_s:
-        kw["reward_lead_s"] = float(cfg.reward_lead_s)
-    return kw
 
 
 def q_clip_for(cfg: TrainConfig, env: EfoldBlockEnv) -> tuple[float, float]:
