@@ -117,7 +117,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
 
             cls = CompiledEfoldDDPG
             extra = dict(precision=resolve_precision(cfg.precision), compile=cfg.compile)
-        return cls(
+        model = cls(
             **common,
             **extra,
             tau=1.0 - cfg.polyak,
@@ -126,6 +126,11 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
             action_l2=cfg.action_l2,
             q_clip=q_clip,
         )
+        if cfg.collector == "process":
+            from efold_lib.training.collector import RolloutCollector
+
+            model.collector = RolloutCollector(model, cfg)  # its worker starts at the first cycle
+        return model
     return cls(**common, tau=0.005)
 
 

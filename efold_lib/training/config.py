@@ -17,6 +17,8 @@ ALGO_NAMES: tuple[str, ...] = ("ddpg", "sac", "tqc")
 """The learners a run can use (:data:`efold_lib.training.extensions.ALGOS` builds them)."""
 TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 GOAL_STATS: tuple[str, ...] = ("her", "desired")
+COLLECTORS: tuple[str, ...] = ("inline", "process")
+"""Where a run's rollouts run (:attr:`TrainConfig.collector`)."""
 REPLAY = "replay_buffer.npz"
 TOP = "top"
 PENDING = "pending"
@@ -184,6 +186,11 @@ class TrainConfig:
     """Validate each epoch's exported actor in a second process (:class:`efold_lib.validator.AsyncValidator`) while
     training goes on, instead of stopping for it. Helps one run's wall clock on a machine with a free core; with two
     runs already filling both cores it only moves the same core-seconds around."""
+    collector: str = "inline"
+    """Where the rollouts run: ``"inline"``, SB3's way (collect a cycle, then train on it, in this process), or
+    ``"process"``, a worker process that collects the next cycle with the current actor while this one trains
+    (:mod:`efold_lib.training.collector`; DDPG on one environment). ``"process"`` lets one run use both cores, at
+    the price of acting with the actor of one cycle earlier; it saves no core-seconds."""
     recipe: str = ""
     """The recipe file this run was made from (:mod:`efold_lib.recipes`; ``""``: settings given by hand). It names
     the run folder, the curve and the policy (:func:`run_name`)."""
@@ -280,6 +287,10 @@ class TrainConfig:
             raise ValueError(
                 f"recipe must be a lower-case name of letters, digits, '.', '_' or '-', got {self.recipe!r}"
             )
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}")
+        if self.collector == "process" and (self.algo != "ddpg" or self.n_envs != 1):
+            raise ValueError("collector 'process' runs DDPG on one environment (algo ddpg, n_envs 1)")
         if self.episodes_per_cycle % self.n_envs:
             raise ValueError(
                 f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of n_envs ({self.n_envs})"

@@ -134,6 +134,9 @@ class EfoldDDPG(DDPG):
         self.last_losses: dict[str, float] = {}
         self._np_actor: list[tuple[str, Any, Any]] | None = None
         self._np_actor_version = -1
+        self.collector: Any = None
+        """A :class:`efold_lib.training.collector.RolloutCollector` (``TrainConfig.collector = "process"``): the
+        cycles come from its worker process, one ahead; ``None``: SB3's rollouts in this process."""
 
     def _numpy_actor(self) -> list[tuple[str, Any, Any]] | None:
         """The actor's layers as NumPy arrays (``None`` if its layout is not Linear/ReLU/Tanh); cached per update."""
@@ -179,6 +182,36 @@ class EfoldDDPG(DDPG):
             else:
                 np.tanh(x, out=x)
         return self.policy.unscale_action(x), state
+
+    def collect_rollouts(self, env: Any, callback: Any, train_freq: Any, replay_buffer: Any, *args: Any, **kwargs: Any):
+        """SB3's rollouts, or with :attr:`collector` the next cycle from its worker: its ``replay_buffer.add`` calls
+        replayed in order, its normaliser statistics taken, the counters advanced; then the cycle after is started
+        with the current actor, to run while this process trains."""
+        if self.collector is None:
+            return super().collect_rollouts(env, callback, train_freq, replay_buffer, *args, **kwargs)
+        from stable_baselines3.common.type_aliases import RolloutReturn
+
+        callback.on_rollout_start()
+        cycle = self.collector.take()
+        for row in cycle["adds"]:
+            replay_buffer.add(*row)
+        if self._vec_normalize_env is not None:
+            self._vec_normalize_env.obs_rms = cycle["obs_rms"]
+        self.num_timesteps += cycle["steps"]
+        self._episode_num += cycle["episodes"]
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        self.collector.prefetch()
+        continue_training = bool(callback.on_step())
+        callback.on_rollout_end()
+        return RolloutReturn(cycle["steps"], cycle["episodes"], continue_training)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "collector"]
+
+    def close_collector(self) -> None:
+        """Stop the rollout collector's worker (if any); a later cycle starts a new one."""
+        if self.collector is not None:
+            self.collector.close()
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)

@@ -237,6 +237,8 @@ def train(  # noqa: C901 - one loop: stages, epochs, validation and its two path
         if cfg.keep_buffer and (state["epoch"] < cfg.epochs or keep_buffer_at_end):  # a later stage goes on from it
             save_replay_buffer(run_dir, model, state["env_steps"])
     finally:
+        if hasattr(model, "close_collector"):
+            model.close_collector()
         if validator is not None:
             validator.close()
             shutil.rmtree(run_dir / PENDING, ignore_errors=True)
