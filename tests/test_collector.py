@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import os
 import signal
 
@@ -77,7 +78,7 @@ def test_process_collector_acts_with_the_actor_of_one_train_call_earlier(monkeyp
     assert model._n_updates == 5 * g
     # requests: the first cycle (0 updates), then after taking cycle k (before train k) the actor has k - 1 calls
     assert sent[:4] == [0, 0, 0, g]
-    assert all(b - a in (0, g) for a, b in zip(sent, sent[1:]))
+    assert all(b - a in (0, g) for a, b in itertools.pairwise(sent))
     assert np.isfinite(buf["actions"]).all() and np.abs(buf["actions"]).max() <= 1.0
 
 
@@ -115,7 +116,7 @@ def test_collector_error_in_the_worker_reaches_the_learner():
     model = build_model(cfg, venv)
     model.collector.cfg_json = {**model.collector.cfg_json, "reward": "bogus"}  # the worker cannot build its env
     try:
-        with pytest.raises(CollectorError, match="reward must be dense or sparse|collector"):
+        with pytest.raises(CollectorError, match=r"the collector failed: ValueError: reward must be dense or sparse"):
             model.learn(total_timesteps=100, progress_bar=False)
     finally:
         model.close_collector()
