@@ -116,7 +116,9 @@ def test_collector_error_in_the_worker_reaches_the_learner():
     model = build_model(cfg, venv)
     model.collector.cfg_json = {**model.collector.cfg_json, "reward": "bogus"}  # the worker cannot build its env
     try:
-        with pytest.raises(CollectorError, match=r"the collector failed: ValueError: reward must be dense or sparse"):
+        with pytest.raises(
+            CollectorError, match=r"the collector failed: ValueError: reward must be 'dense' or 'sparse', got 'bogus'"
+        ):
             model.learn(total_timesteps=100, progress_bar=False)
     finally:
         model.close_collector()
