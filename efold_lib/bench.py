@@ -16,8 +16,9 @@ measurement                what is timed
 ``policy``                 the shipped MLP, batch 1: NumPy path vs torch path (us per call)
 ``rollout_action``         a training rollout's action selection: SB3's torch ``predict`` vs EfoldDDPG's NumPy
                            actor (the *before* and *after* of that speed work)
-``train_<recipe>``         SB3 training of each recipe after warm-up: env steps/s, gradient steps/s and the
-                           ratio to the bare environment
+``train_<recipe>``         SB3 training of each recipe after warm-up: env steps/s, gradient steps/s, the
+                           ratio to the bare environment and core-seconds per 10,000 env steps (this
+                           process's CPU plus the rollout collector's, where it has one)
 ``teleop_<sensor>``        the teleoperation loop's compute per step (p50/p99, ms) with each sensor, without
 ``teleop_<sensor>_render`` and with the 240x240 live view rendered every step (the app's renderer, no MSAA)
 =========================  ==================================================================================
@@ -209,12 +210,15 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
     "ddpg": {"algo": "ddpg", "compile": False},
     "ddpg_compiled": {"algo": "ddpg", "compile": True},
     "ddpg_compiled_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16"},
+    "ddpg_collector": {"algo": "ddpg", "compile": True, "collector": "process"},
+    "ddpg_collector_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16", "collector": "process"},
     "ddpg_1to1": {"algo": "ddpg", "gradient_steps_per_cycle": 200},
     "tqc": {"algo": "tqc"},
     "sac": {"algo": "sac"},
 }
 """Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes) on the eager fp32 learner (the
-path before the compiled one), on the compiled fp32 and compiled bf16 learners (:mod:`efold_lib.learner`), DDPG
+path before the compiled one), on the compiled fp32 and compiled bf16 learners (:mod:`efold_lib.learner`), the same
+two with the rollouts in a second process one cycle ahead (``collector = "process"``: one run on both cores), DDPG
 with SB3's default ratio of one gradient step per env step, and the stronger recipes of :mod:`efold_lib.train`."""
 
 PROFILES: dict[str, dict[str, Any]] = {
@@ -254,19 +258,29 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
     cfg = TrainConfig(reward="dense", seed=0, learning_starts=200, buffer_size=20_000, **TRAIN_RECIPES[recipe])
     venv = make_vec_env(cfg)
     model = build_model(cfg, venv)
-    model.learn(total_timesteps=400, progress_bar=False)  # past learning_starts: updates run from here on
-    steps = 200 * max(1, int(round(seconds * 150 / 200 / (5 if recipe == "ddpg_1to1" else 1))))
-    n0, g0, t0 = model.num_timesteps, model._n_updates, time.perf_counter()
-    model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False)
-    dt = time.perf_counter() - t0
-    venv.close()
-    env_sps = (model.num_timesteps - n0) / dt
+    try:
+        model.learn(total_timesteps=400, progress_bar=False)  # past learning_starts: updates run from here on
+        steps = 200 * max(1, int(round(seconds * 150 / 200 / (5 if recipe == "ddpg_1to1" else 1))))
+        col = getattr(model, "collector", None)
+        w0 = 0.0 if col is None else col.worker_cpu_s
+        n0, g0, t0, c0 = model.num_timesteps, model._n_updates, time.perf_counter(), time.process_time()
+        model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False)
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        worker_cpu = 0.0 if col is None else col.worker_cpu_s - w0
+    finally:
+        if hasattr(model, "close_collector"):
+            model.close_collector()
+        venv.close()
+    n = model.num_timesteps - n0
     return {
-        "env_steps": int(model.num_timesteps - n0),
+        "env_steps": int(n),
         "seconds": dt,
-        "env_steps_per_s": env_sps,
+        "env_steps_per_s": n / dt,
         "gradient_steps_per_s": (model._n_updates - g0) / dt,
-        "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, model.num_timesteps - n0),
+        "gradient_steps_per_env_step": (model._n_updates - g0) / max(1, n),
+        # this process's CPU plus the collector's (its cycles taken during the timing; one in flight is not)
+        "core_s_per_10k_steps": (cpu + worker_cpu) * 10_000 / max(1, n),
+        "collector_core_s_per_10k_steps": worker_cpu * 10_000 / max(1, n),
     }
 
 
@@ -368,6 +382,8 @@ BUDGET_S: dict[str, float] = {
     "train_ddpg": 20,
     "train_ddpg_compiled": 20,
     "train_ddpg_compiled_bf16": 20,
+    "train_ddpg_collector": 20,
+    "train_ddpg_collector_bf16": 20,
     "train_ddpg_1to1": 20,
     **{f"train_profile_{p}": 100 for p in PROFILES},
     "train_tqc": 20,
@@ -558,7 +574,8 @@ def bench_markdown(res: dict[str, Any]) -> str:
             n,
             f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
             f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
-            f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate",
+            f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate; "
+            f"{val(n, 'core_s_per_10k_steps'):.1f} core-s per 10,000 env steps",
         )
     for p in PROFILES:
         n, x = f"train_profile_{p}", r.get(f"train_profile_{p}", {})

@@ -41,6 +41,16 @@ def test_bench_training_measurement_reports_throughput():
     out = bench.run_measurement("train_ddpg", 0.5)
     assert out["env_steps"] >= 200 and out["env_steps_per_s"] > 0
     assert out["gradient_steps_per_env_step"] == pytest.approx(0.2, rel=0.05)  # 40 per 2 x 100-step episodes
+    assert out["core_s_per_10k_steps"] > 0
+
+
+def test_bench_collector_measurement_counts_the_workers_core_seconds():
+    # the rollouts run in the collector's process: its CPU must be in the row, or the row would undercount
+    out = bench.run_measurement("train_ddpg_collector", 0.5)
+    assert out["env_steps"] >= 200 and out["gradient_steps_per_env_step"] == pytest.approx(0.2, rel=0.05)
+    # the worker stepped the env: 10,000 env steps cost at least their physics (~6 core-s at 0.6 ms per step here)
+    assert out["collector_core_s_per_10k_steps"] > 3.0
+    assert out["core_s_per_10k_steps"] > out["collector_core_s_per_10k_steps"]
 
 
 def test_unknown_measurement_is_refused():
