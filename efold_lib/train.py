@@ -103,6 +103,7 @@ from efold_lib.training.reports import (  # noqa: F401
     _read_curves,
     hours_to_reach,
     seed_table,
+    spread_check,
     training_table,
     window_table,
 )

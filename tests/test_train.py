@@ -884,3 +884,38 @@ def test_the_return_clip_diagnostic():
     assert dense["mean_reward"] < 0 and np.isfinite(dense["mean_return"])
     with pytest.raises(ValueError):
         return_clip_shares(ZeroPolicy(), gamma=1.0)
+
+
+def test_spread_check_counts_the_epochs_inside_the_seeds_range(tmp_path):
+    from efold_lib.train import _write_progress, spread_check
+
+    def curve(name, pairs):
+        _write_progress(
+            tmp_path / f"{name}.csv",
+            [
+                {
+                    "epoch": e,
+                    "env_steps": 10000 * e,
+                    "wall_clock_s": 60.0 * e,
+                    "success_01": s,
+                    "success_005": s,
+                    "drops": 0,
+                    "standard_success": s,
+                }
+                for e, s in pairs
+            ],
+        )
+
+    curve("seed0", [(2, 0.1), (4, 0.3), (6, 0.5), (8, 0.6)])
+    curve("seed1", [(2, 0.2), (4, 0.4), (6, 0.4), (8, 0.7)])
+    curve("new", [(2, 0.15), (4, 0.2), (6, 0.45), (8, 0.9), (10, 0.1)])  # epoch 10: no seed has it
+    out = spread_check("new", ["seed0", "seed1"], 1, 10, tmp_path)
+    assert (out["epochs"], out["inside"], out["below"], out["above"]) == (4, 2, 1, 1)
+    assert out["rows"][1] == (4, 0.2, 0.3, 0.4)
+    assert out["mean_candidate"] == pytest.approx((0.15 + 0.2 + 0.45 + 0.9) / 4)
+    assert out["mean_seeds"] == pytest.approx((0.15 + 0.35 + 0.45 + 0.65) / 4)
+    assert spread_check("new", ["seed0"], 3, 6, tmp_path)["inside"] == 0  # 0.2 < 0.3 and 0.45 < 0.5
+    with pytest.raises(ValueError, match="share no validated epoch"):
+        spread_check("new", ["seed0"], 9, 10, tmp_path)
+    with pytest.raises(KeyError, match="no training curve 'gone'"):
+        spread_check("gone", ["seed0"], 1, 10, tmp_path)

@@ -139,3 +139,41 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
             f"| {', '.join(short) or '-'} |"
         )
     return "\n".join(lines)
+
+
+def spread_check(
+    candidate: str, seeds: list[str], first: int, last: int, directory: str | Path | None = None
+) -> dict[str, object]:
+    """Whether the curve ``candidate`` lies inside the spread of the curves ``seeds`` (file stems in
+    ``data/training/``) at the same epochs: for each of its validated epochs in ``first..last`` that every seed also
+    validated, the seeds' min and max success@0.1 there. Returns ``{"epochs", "inside", "below", "above",
+    "mean_candidate", "mean_seeds", "rows"}``; ``rows`` is one ``(epoch, value, seeds_min, seeds_max)`` per epoch.
+    Raises ``KeyError`` for a missing curve and ``ValueError`` when no epoch is shared."""
+    curves = _read_curves(directory)
+    for stem in [candidate, *seeds]:
+        if stem not in curves:
+            raise KeyError(f"no training curve {stem!r}")
+    if not seeds:
+        raise ValueError("spread_check needs at least one seed curve")
+
+    def by_epoch(stem: str) -> dict[int, float]:
+        return {
+            int(float(r["epoch"])): float(r["success_01"])
+            for r in curves[stem]
+            if first <= int(float(r["epoch"])) <= last and r.get("success_01", "") != ""
+        }
+
+    cand, others = by_epoch(candidate), [by_epoch(s) for s in seeds]
+    shared = sorted(e for e in cand if all(e in o for o in others))
+    if not shared:
+        raise ValueError(f"{candidate} and {', '.join(seeds)} share no validated epoch in {first}-{last}")
+    rows = [(e, cand[e], min(o[e] for o in others), max(o[e] for o in others)) for e in shared]
+    return {
+        "epochs": len(rows),
+        "inside": sum(lo <= v <= hi for _, v, lo, hi in rows),
+        "below": sum(v < lo for _, v, lo, _ in rows),
+        "above": sum(v > hi for _, v, _, hi in rows),
+        "mean_candidate": float(np.mean([v for _, v, _, _ in rows])),
+        "mean_seeds": float(np.mean([np.mean([o[e] for o in others]) for e in shared])),
+        "rows": rows,
+    }
