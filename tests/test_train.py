@@ -911,6 +911,7 @@ def test_spread_check_counts_the_epochs_inside_the_seeds_range(tmp_path):
     curve("new", [(2, 0.15), (4, 0.2), (6, 0.45), (8, 0.9), (10, 0.1)])  # epoch 10: no seed has it
     out = spread_check("new", ["seed0", "seed1"], 1, 10, tmp_path)
     assert (out["epochs"], out["inside"], out["below"], out["above"]) == (4, 2, 1, 1)
+    assert out["chance_inside"] == pytest.approx(1 / 3)  # a third seed lands between two with probability 1/3
     assert out["rows"][1] == (4, 0.2, 0.3, 0.4)
     assert out["mean_candidate"] == pytest.approx((0.15 + 0.2 + 0.45 + 0.9) / 4)
     assert out["mean_seeds"] == pytest.approx((0.15 + 0.35 + 0.45 + 0.65) / 4)

@@ -147,7 +147,10 @@ def spread_check(
     """Whether the curve ``candidate`` lies inside the spread of the curves ``seeds`` (file stems in
     ``data/training/``) at the same epochs: for each of its validated epochs in ``first..last`` that every seed also
     validated, the seeds' min and max success@0.1 there. Returns ``{"epochs", "inside", "below", "above",
-    "mean_candidate", "mean_seeds", "rows"}``; ``rows`` is one ``(epoch, value, seeds_min, seeds_max)`` per epoch.
+    "chance_inside", "mean_candidate", "mean_seeds", "rows"}``; ``rows`` is one ``(epoch, value, seeds_min,
+    seeds_max)`` per epoch. ``chance_inside`` is the share of epochs one more seed of the *same* path would have
+    inside the min-max of ``n`` seeds, ``(n - 1) / (n + 1)`` (exchangeable draws), and ``1 / (n + 1)`` below and
+    above each: the yardstick for "inside the spread" (with 3 seeds, half the epochs).
     Raises ``KeyError`` for a missing curve and ``ValueError`` when no epoch is shared."""
     curves = _read_curves(directory)
     for stem in [candidate, *seeds]:
@@ -173,6 +176,7 @@ def spread_check(
         "inside": sum(lo <= v <= hi for _, v, lo, hi in rows),
         "below": sum(v < lo for _, v, lo, _ in rows),
         "above": sum(v > hi for _, v, _, hi in rows),
+        "chance_inside": (len(seeds) - 1) / (len(seeds) + 1),
         "mean_candidate": float(np.mean([v for _, v, _, _ in rows])),
         "mean_seeds": float(np.mean([np.mean([o[e] for o in others]) for e in shared])),
         "rows": rows,
