@@ -262,11 +262,16 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
         model.learn(total_timesteps=400, progress_bar=False)  # past learning_starts: updates run from here on
         steps = 200 * max(1, int(round(seconds * 150 / 200 / (5 if recipe == "ddpg_1to1" else 1))))
         col = getattr(model, "collector", None)
-        w0 = 0.0 if col is None else col.worker_cpu_s
+        w0, i0, l0 = (0.0, 0.0, 0.0) if col is None else (col.worker_cpu_s, col.worker_idle_s, col.learner_wait_s)
         n0, g0, t0, c0 = model.num_timesteps, model._n_updates, time.perf_counter(), time.process_time()
         model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         worker_cpu = 0.0 if col is None else col.worker_cpu_s - w0
+        waits = (
+            {}
+            if col is None
+            else {"collector_idle_s": col.worker_idle_s - i0, "learner_wait_s": col.learner_wait_s - l0}
+        )
     finally:
         if hasattr(model, "close_collector"):
             model.close_collector()
@@ -281,6 +286,7 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
         # this process's CPU plus the collector's (its cycles taken during the timing; one in flight is not)
         "core_s_per_10k_steps": (cpu + worker_cpu) * 10_000 / max(1, n),
         "collector_core_s_per_10k_steps": worker_cpu * 10_000 / max(1, n),
+        **waits,
     }
 
 
@@ -575,7 +581,13 @@ def bench_markdown(res: dict[str, Any]) -> str:
             f"{val(n, 'env_steps_per_s'):.0f} env steps/s, {val(n, 'gradient_steps_per_s'):.0f} gradient "
             f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
             f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate; "
-            f"{val(n, 'core_s_per_10k_steps'):.1f} core-s per 10,000 env steps",
+            f"{val(n, 'core_s_per_10k_steps'):.1f} core-s per 10,000 env steps"
+            + (
+                f" (the learner waited {100 * val(n, 'learner_wait_s') / val(n, 'seconds'):.0f} % of the time for "
+                f"rollouts, the collector {100 * val(n, 'collector_idle_s') / val(n, 'seconds'):.0f} % for the learner)"
+                if "learner_wait_s" in r.get(n, {})
+                else ""
+            ),
         )
     for p in PROFILES:
         n, x = f"train_profile_{p}", r.get(f"train_profile_{p}", {})

@@ -51,6 +51,7 @@ def test_bench_collector_measurement_counts_the_workers_core_seconds():
     # the worker stepped the env: 10,000 env steps cost at least their physics (~6 core-s at 0.6 ms per step here)
     assert out["collector_core_s_per_10k_steps"] > 3.0
     assert out["core_s_per_10k_steps"] > out["collector_core_s_per_10k_steps"]
+    assert 0.0 <= out["learner_wait_s"] < out["seconds"] and 0.0 <= out["collector_idle_s"] < out["seconds"]
 
 
 def test_unknown_measurement_is_refused():

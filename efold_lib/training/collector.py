@@ -81,7 +81,9 @@ def _worker(conn: Any, cfg_json: dict[str, Any], obs_rms: Any, num_timesteps: in
         model.learning_starts = int(learning_starts)
         conn.send(("ready", None))
         while True:
+            w0 = time.perf_counter()
             msg = conn.recv()
+            idle_s = time.perf_counter() - w0  # waiting for the learner's request
             if msg is None:
                 break
             weights, num_timesteps, learning_starts = msg
@@ -109,6 +111,7 @@ def _worker(conn: Any, cfg_json: dict[str, Any], obs_rms: Any, num_timesteps: in
                         "episodes": int(out.n_episodes),
                         "obs_rms": venv.obs_rms,
                         "cpu_s": time.process_time() - c0,
+                        "idle_s": idle_s,
                     },
                 )
             )
@@ -138,6 +141,10 @@ class RolloutCollector:
         self.restarts = 0
         self.worker_cpu_s = 0.0
         """Core-seconds the worker spent collecting (summed over the cycles taken)."""
+        self.worker_idle_s = 0.0
+        """Seconds the worker waited for the learner's next request (the learner bounds the pipeline)."""
+        self.learner_wait_s = 0.0
+        """Seconds the learner waited in :meth:`take` for a cycle (the collector bounds the pipeline)."""
         self._proc: Any = None
         self._conn: Any = None
         self._in_flight = False
@@ -202,8 +209,8 @@ class RolloutCollector:
 
     # -- cycles -------------------------------------------------------------------------------------------------
     def take(self) -> dict[str, Any]:
-        """The next cycle: ``{"adds", "steps", "episodes", "obs_rms", "cpu_s"}``. A worker that died is replaced
-        and the cycle collected again (with the learner's current actor, normaliser and counters)."""
+        """The next cycle: ``{"adds", "steps", "episodes", "obs_rms", "cpu_s", "idle_s"}``. A worker that died is
+        replaced and the cycle collected again (with the learner's current actor, normaliser and counters)."""
         deaths = 0
         while True:
             try:
@@ -211,9 +218,12 @@ class RolloutCollector:
                     self._start()
                 if not self._in_flight:
                     self._send_request()
+                w0 = time.perf_counter()
                 _, cycle = self._recv()
+                self.learner_wait_s += time.perf_counter() - w0
                 self._in_flight = False
                 self.worker_cpu_s += float(cycle["cpu_s"])
+                self.worker_idle_s += float(cycle["idle_s"])
                 return cycle
             except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as exc:
                 deaths += 1
