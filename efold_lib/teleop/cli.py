@@ -61,6 +61,12 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         "(default 0: off; see SafetyConfig.lead_s)",
     )
     p.add_argument(
+        "--auto-lead",
+        action="store_true",
+        help="the command prediction tunes itself: its lead is the hand's lag behind the goal, estimated online "
+        "(starting from --lead; see SafetyConfig.auto_lead)",
+    )
+    p.add_argument(
         "--leash",
         type=_nonneg_float,
         default=0.0,
@@ -94,6 +100,11 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         help="command prediction lead (s) of the safety layer in every test (default 0: off)",
     )
     q.add_argument(
+        "--auto-lead",
+        action="store_true",
+        help="the self-tuning lead in every test (SafetyConfig.auto_lead; starts from --lead)",
+    )
+    q.add_argument(
         "--leash",
         type=_nonneg_float,
         default=0.0,
@@ -104,7 +115,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         help="JSON file (default data/results/table4_telemanipulation.json, "
-        "table4_telemanipulation_lead<S>[_leash<R>].json with --lead/--leash)",
+        "table4_telemanipulation_lead<S>[_leash<R>].json with --lead/--leash, _leadauto with --auto-lead)",
     )
     q.add_argument(
         "--merge",
@@ -145,7 +156,7 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
             csv=args.csv,
             log=args.log,
             device=args.device,
-            safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead, leash=args.leash),
+            safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead, leash=args.leash, auto_lead=args.auto_lead),
             max_records=max(1, int(round(args.keep_seconds / 0.04))),
         )
     except SourceError as exc:
@@ -207,9 +218,10 @@ def _cmd_table(args: argparse.Namespace) -> int:
             sensors=args.sensors,
             policies=args.policies,
             seed=args.seed,
-            out=args.out or table_iv_path(args.lead, args.leash),
+            out=args.out or table_iv_path(args.lead, args.leash, args.auto_lead),
             lead_s=args.lead,
             leash=args.leash,
+            auto_lead=args.auto_lead,
             merge=args.merge,
             progress=lambda s: print(s, file=sys.stderr, flush=True),
         )

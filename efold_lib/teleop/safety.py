@@ -20,6 +20,9 @@ refuses discontinuous or non-finite ones), for one z angle:
   rad. It offsets the policy's own lag behind a moving goal (a lead compensator, as predictive displays and
   command predictors do for delayed teleoperation); it is off during HOLD, the bumpless blend and an e-stop, and
   the rate limit still bounds the goal sent;
+* **self-tuning lead** (opt-in, ``auto_lead``): the prediction's ``lead_s`` is not fixed but the hand's lag behind
+  the goal sent, estimated online from the last 4 s of goal and block (:class:`efold_lib.teleop.lag.LagEstimator`;
+  ``lead_s`` is its starting value), so no lead is tuned by hand per policy;
 * **goal leash** (opt-in, ``leash > 0``): the goal sent stays within ``leash`` rad of the block's angle, on the
   side the operator went (a reference governor: the policy chases a carrot that moves ahead of the block instead of
   a goal far away). A goal nearly pi away is ambiguous to a policy that sees it as a quaternion: it may turn the
@@ -50,6 +53,7 @@ import numpy as np
 
 from efold_lib.common import MAX_LEAD
 from efold_lib.goals import DT
+from efold_lib.teleop.lag import LagEstimator
 
 __all__ = ["SafetyConfig", "SafetyLayer", "SafetyOutput", "validate_command"]
 
@@ -104,8 +108,13 @@ class SafetyConfig:
     """Cap of the prediction's offset from the command (rad)."""
     leash: float = 0.0
     """Goal leash: the goal sent is at most this far from the block's angle (rad; 0: off)."""
+    auto_lead: bool = False
+    """The command prediction tunes itself: its lead is the hand's lag behind the goal sent, estimated online
+    (:class:`efold_lib.teleop.lag.LagEstimator`), starting from ``lead_s``."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.auto_lead, (bool, np.bool_)):
+            raise ValueError(f"SafetyConfig.auto_lead must be True or False, got {self.auto_lead!r}")
         if (
             isinstance(self.lead_window, bool)
             or not isinstance(self.lead_window, numbers.Integral)
@@ -195,6 +204,10 @@ class SafetyLayer:
         self._offset_rate = 0.0  # rad per update of that decay
         self._transfer_pending = True  # next fresh command: choose its branch nearest the goal
         self._recent: deque[tuple[float, float]] = deque(maxlen=int(self.config.lead_window))  # (t, command)
+        self.lag: LagEstimator | None = (
+            LagEstimator(initial_s=self.config.lead_s, dt=self.config.dt) if self.config.auto_lead else None
+        )
+        """With ``auto_lead``: the online estimate of the hand's lag, the prediction's lead (``lag.lag_s``)."""
         self._started = False  # the first fresh data has arrived
         self.rejected = 0
         self.hold_events = 0
@@ -239,6 +252,8 @@ class SafetyLayer:
             self.estopped = True
             self.estops += 1
             self._event(ev, t, "estop")
+        if self.lag is not None:
+            self.lag.clear_history()
         return ev
 
     # ------------------------------------------------------------------ update
@@ -288,6 +303,7 @@ class SafetyLayer:
                     self.goal = here
                 self._transfer_pending = True
             self._recent.clear()
+            self._record_lag(None)  # the goal does not follow a command in HOLD
             if not self._started:  # no data yet: the goal follows the block (HOLD = where the block is)
                 here, _ = validate_command(block_angle, math.inf)
                 if here is not None:
@@ -323,8 +339,9 @@ class SafetyLayer:
             self._recent.clear()
         velocity = self._velocity() if len(self._recent) >= 2 else 0.0
         measured, _ = validate_command(rate, math.inf)
-        if cfg.lead_s > 0 and len(self._recent) >= 2:
-            lead = max(-cfg.max_lead, min(cfg.max_lead, velocity * cfg.lead_s))
+        lead_s = cfg.lead_s if self.lag is None else self.lag.lag_s
+        if lead_s > 0 and len(self._recent) >= 2:
+            lead = max(-cfg.max_lead, min(cfg.max_lead, velocity * lead_s))
         target = cmd + self._offset + lead
         leashed = False
         if cfg.leash > 0:
@@ -345,6 +362,7 @@ class SafetyLayer:
             goal_rate = measured if measured is not None and is_fresh else velocity
         if cfg.max_rate is not None:
             goal_rate = max(-float(cfg.max_rate), min(float(cfg.max_rate), goal_rate))
+        self._record_lag(None if self._offset else block_angle)  # blending in: not the hand following its goal
         return SafetyOutput(
             self.goal,
             raw,
@@ -359,6 +377,17 @@ class SafetyLayer:
             leashed,
             goal_rate,
         )
+
+    def _record_lag(self, block_angle: Any) -> None:
+        """With ``auto_lead``: one step of the goal sent and the block for the lag estimate (``None`` or a bad
+        reading: the window starts again)."""
+        if self.lag is None:
+            return
+        here, _ = validate_command(block_angle, math.inf)
+        if here is None:
+            self.lag.clear_history()
+        else:
+            self.lag.update(self.goal, here)
 
     def _velocity(self) -> float:
         """Least-squares slope (rad/s) of the recent fresh commands (at least two)."""
