@@ -873,6 +873,12 @@ def test_app_runs_as_an_asyncio_task_driven_by_the_stand_in():
     assert app.loop.safety.config.leash == 0.0
     app.leash_slider.value = 1.5  # the goal leash from the widget
     assert app.loop.safety.config.leash == pytest.approx(1.5)
+    assert app.loop.safety.lag is None and "lead auto" not in app.status.value
+    app.auto_lead_box.value = True  # the self-tuning lead, starting from the slider's 0.2 s
+    assert app.loop.safety.config.auto_lead and app.loop.safety.lag.lag_s == pytest.approx(0.2)
+    assert "lead auto 0.20 s" in app.status.value
+    app.auto_lead_box.value = False
+    assert app.loop.safety.lag is None and not app.loop.safety.config.auto_lead
     app.close()
     chart = StripChart(seconds=2.0, width=100, height=40)
     for k in range(80):

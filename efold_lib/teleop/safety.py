@@ -378,6 +378,14 @@ class SafetyLayer:
             goal_rate,
         )
 
+    def set_auto_lead(self, on: bool) -> None:
+        """Turn the self-tuning lead on (a fresh estimate, starting from ``lead_s``) or off (back to ``lead_s``)."""
+        self.config.auto_lead = bool(on)
+        if not on:
+            self.lag = None
+        elif self.lag is None:
+            self.lag = LagEstimator(initial_s=self.config.lead_s, dt=self.config.dt)
+
     def _record_lag(self, block_angle: Any) -> None:
         """With ``auto_lead``: one step of the goal sent and the block for the lag estimate (``None`` or a bad
         reading: the window starts again)."""

@@ -252,6 +252,13 @@ class TeleopApp:
             style={"description_width": "100px"},
         )
         self.lead_slider.observe(self._on_lead, names="value")
+        self.auto_lead_box = W.Checkbox(
+            value=bool(safety.config.auto_lead) if safety is not None else False,
+            description="auto lead",
+            indent=False,
+            layout=W.Layout(width="110px"),
+        )
+        self.auto_lead_box.observe(self._on_auto_lead, names="value")
         leash0 = safety.config.leash if safety is not None else 0.0
         self.leash_slider = W.FloatSlider(
             value=min(max(leash0, 0.0), 3.0),
@@ -286,7 +293,7 @@ class TeleopApp:
         self.widget = W.VBox(
             [
                 W.VBox([self.slider, self.slider_help]),
-                W.HBox([self.dropdown, self.lead_slider, self.leash_slider]),
+                W.HBox([self.dropdown, self.lead_slider, self.auto_lead_box, self.leash_slider]),
                 self.buttons,
                 W.HBox([self.image, W.VBox(side)]),
                 self.status,
@@ -321,6 +328,12 @@ class TeleopApp:
     def _on_lead(self, change: dict[str, Any]) -> None:
         """The lead slider: the safety layer's command prediction (:attr:`SafetyConfig.lead_s`), 0 = off."""
         self._set_safety("lead_s", change["new"], 1.0)
+
+    def _on_auto_lead(self, change: dict[str, Any]) -> None:
+        """The auto-lead box: the lead tunes itself to the hand's lag (:attr:`SafetyConfig.auto_lead`), starting
+        from the lead slider's value."""
+        self.loop.safety.set_auto_lead(bool(change["new"]))
+        self._update_status()
 
     def _on_leash(self, change: dict[str, Any]) -> None:
         """The leash slider: how far the goal sent may run from the block (:attr:`SafetyConfig.leash`), 0 = off."""
@@ -621,6 +634,8 @@ class TeleopApp:
             )
             if s.hold:
                 parts.append("<b style='color:#b60'>HOLD</b>")
+        if s.lag is not None:
+            parts.append(f"lead auto {s.lag.lag_s:.2f} s")
         cam = self.browser_camera
         if cam is not None and getattr(loop.source, "name", "") == "browser-camera" and not cam.streaming:
             why = cam.status if cam.status != "off" else "waiting for the browser (is the notebook open in one?)"
