@@ -9,11 +9,7 @@ lag differs per policy (about 0.17 s for ``best``, 0.22 s for the authors' actor
 * every ``every`` steps, when the goal moved enough in the window (std at least ``min_motion`` rad), it finds the
   delay ``d`` (whole steps, 0 to ``max_lag_s``) that minimises the mean squared wrapped difference between the block
   at ``t`` and the goal at ``t - d``, refines it between steps with a parabola through the neighbouring errors, and
-  moves its estimate a fraction ``gain`` of the way there;
-* a window in which the hand did not follow its goal says nothing about its lag, and is skipped: one whose best
-  delay leaves more than ``max_residual`` of the goal's variance unexplained (a stall, a drop, a block stuck
-  against a fast swing), or whose best delay is the search's edge ``max_lag_s`` (the true one may lie beyond).
-  Without this a stalled block reads as a long lag, the lead grows, and the stall gets worse.
+  moves its estimate a fraction ``gain`` of the way there.
 
 The goal sent already holds the lead, so what is measured is the hand's lag behind its own input, which the lead
 does not change: the estimate does not chase its own correction (a loop that measured the block against the
@@ -49,7 +45,6 @@ class LagEstimator:
         min_motion: float = 0.05,
         gain: float = 0.5,
         dt: float = DT,
-        max_residual: float = 0.2,
     ) -> None:
         for name, v in (("initial_s", initial_s), ("max_lag_s", max_lag_s), ("min_motion", min_motion), ("dt", dt)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -58,9 +53,6 @@ class LagEstimator:
             raise ValueError("LagEstimator dt and max_lag_s must be > 0")
         if not (isinstance(gain, (int, float)) and 0.0 < gain <= 1.0):
             raise ValueError(f"LagEstimator gain must be in (0, 1], got {gain!r}")
-        if not (isinstance(max_residual, (int, float)) and 0.0 < max_residual <= math.inf):
-            raise ValueError(f"LagEstimator max_residual must be > 0, got {max_residual!r}")
-        self.max_residual = float(max_residual)
         self.dt = float(dt)
         self.max_steps = max(1, int(round(max_lag_s / self.dt)))
         for name, v in (("window", window), ("every", every)):
@@ -81,8 +73,6 @@ class LagEstimator:
         """The current estimate (s)."""
         self.updates = 0
         """Windows that moved the estimate."""
-        self.skipped = 0
-        """Windows with enough motion that were skipped (the hand did not follow, or the lag is at the edge)."""
         self.last_measured_s: float | None = None
         """The lag the last such window measured (before the smoothing)."""
         self._goal.clear()
@@ -98,8 +88,7 @@ class LagEstimator:
 
     def measure(self, goal: np.ndarray, block: np.ndarray) -> float | None:
         """The lag (s) of ``block`` behind ``goal`` (equal-length arrays of rad, oldest first), or ``None`` when the
-        goal moves too little to tell, when the best delay explains too little of the goal's motion, or when it is
-        the search's edge (see the module docstring)."""
+        goal moves too little to tell."""
         g, b = np.asarray(goal, dtype=np.float64), np.asarray(block, dtype=np.float64)
         if g.shape != b.shape or g.ndim != 1 or g.size < 2 * self.max_steps + 2:
             raise ValueError("measure needs two 1-D arrays of the same length, at least twice the largest lag + 2")
@@ -109,9 +98,6 @@ class LagEstimator:
         # the same samples of the block for every delay: the last n - m steps
         errs = np.array([np.mean(_wrap(b[m:] - g[m - d : n - d]) ** 2) for d in range(m + 1)])
         d = int(np.argmin(errs))
-        if d == m or errs[d] > self.max_residual * float(np.var(g[m:])):
-            self.skipped += 1
-            return None
         frac = 0.0
         if 0 < d < m:
             lo, mid, hi = errs[d - 1], errs[d], errs[d + 1]
