@@ -19,18 +19,15 @@ until the first window with enough motion. Everything is causal: only past steps
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 import numpy as np
 
+from efold_lib.common import finite_or_none
 from efold_lib.goals import DT
+from efold_lib.metrics import wrapped_mse
 
 __all__ = ["LagEstimator"]
-
-
-def _wrap(x: np.ndarray) -> np.ndarray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
 class LagEstimator:
@@ -47,7 +44,8 @@ class LagEstimator:
         dt: float = DT,
     ) -> None:
         for name, v in (("initial_s", initial_s), ("max_lag_s", max_lag_s), ("min_motion", min_motion), ("dt", dt)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            x = finite_or_none(v)
+            if x is None or x < 0:
                 raise ValueError(f"LagEstimator {name} must be a finite number >= 0, got {v!r}")
         if dt <= 0 or max_lag_s <= 0:
             raise ValueError("LagEstimator dt and max_lag_s must be > 0")
@@ -95,8 +93,9 @@ class LagEstimator:
         if not (np.isfinite(g).all() and np.isfinite(b).all()) or float(np.std(g)) < self.min_motion:
             return None
         n, m = g.size, self.max_steps
-        # the same samples of the block for every delay: the last n - m steps
-        errs = np.array([np.mean(_wrap(b[m:] - g[m - d : n - d]) ** 2) for d in range(m + 1)])
+        # the same samples of the block (the last n - m steps) against the goal shifted by each delay 0..m
+        shifted = np.stack([g[m - d : n - d] for d in range(m + 1)])
+        errs = wrapped_mse(b[m:], shifted)
         d = int(np.argmin(errs))
         frac = 0.0
         if 0 < d < m:
@@ -108,7 +107,7 @@ class LagEstimator:
 
     def update(self, goal: float, block: float) -> float:
         """Record one step (the goal sent and the block's angle, rad) and return the current estimate (s)."""
-        if not (math.isfinite(goal) and math.isfinite(block)):
+        if finite_or_none(goal) is None or finite_or_none(block) is None:
             self.clear_history()
             return self.lag_s
         self._goal.append(float(goal))

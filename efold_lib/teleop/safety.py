@@ -204,10 +204,9 @@ class SafetyLayer:
         self._offset_rate = 0.0  # rad per update of that decay
         self._transfer_pending = True  # next fresh command: choose its branch nearest the goal
         self._recent: deque[tuple[float, float]] = deque(maxlen=int(self.config.lead_window))  # (t, command)
-        self.lag: LagEstimator | None = (
-            LagEstimator(initial_s=self.config.lead_s, dt=self.config.dt) if self.config.auto_lead else None
-        )
+        self.lag: LagEstimator | None = None
         """With ``auto_lead``: the online estimate of the hand's lag, the prediction's lead (``lag.lag_s``)."""
+        self.set_auto_lead(self.config.auto_lead)
         self._started = False  # the first fresh data has arrived
         self.rejected = 0
         self.hold_events = 0
@@ -252,8 +251,7 @@ class SafetyLayer:
             self.estopped = True
             self.estops += 1
             self._event(ev, t, "estop")
-        if self.lag is not None:
-            self.lag.clear_history()
+        self._record_lag(None)  # a frozen goal says nothing about the hand's lag
         return ev
 
     # ------------------------------------------------------------------ update
@@ -383,7 +381,7 @@ class SafetyLayer:
         self.config.auto_lead = bool(on)
         if not on:
             self.lag = None
-        elif self.lag is None:
+        elif getattr(self, "lag", None) is None:
             self.lag = LagEstimator(initial_s=self.config.lead_s, dt=self.config.dt)
 
     def _record_lag(self, block_angle: Any) -> None:

@@ -45,7 +45,9 @@ class CollectorError(RuntimeError):
 
 
 class _Recorder:
-    """Stands in for the replay buffer in the worker: records each ``add`` call's arguments (copied)."""
+    """Stands in for the replay buffer in the worker: records each ``add`` call's arguments. SB3 hands it fresh
+    objects every step (its own copies of the observations, new actions, rewards and infos), and the rows are
+    pickled to the learner once per cycle, so nothing is copied here."""
 
     optimize_memory_usage = False
 
@@ -53,7 +55,7 @@ class _Recorder:
         self.rows: list[tuple[Any, ...]] = []
 
     def add(self, obs: Any, next_obs: Any, action: Any, reward: Any, done: Any, infos: Any) -> None:
-        self.rows.append(copy.deepcopy((obs, next_obs, action, reward, done, infos)))
+        self.rows.append((obs, next_obs, action, reward, done, infos))
 
 
 def _worker(conn: Any, cfg_json: dict[str, Any], obs_rms: Any, num_timesteps: int, learning_starts: int) -> None:
