@@ -16,6 +16,10 @@ what changes is how it runs:
   weights, the Adam state, the targets and the losses stay float32 (the autocast outputs are cast back to
   float32 before the TD target and the losses are formed). On a CPU without bf16 matrix units the learner falls
   back to fp32 with one printed line (:func:`resolve_precision`);
+* ``precision="bf16critic"``: bf16 for the critic's and the target networks' products only; the actor's own
+  forward and backward in the actor loss stay fp32. On a trained run's batch (``paper-sparse-seed2``, epoch 175,
+  4,096 transitions) full bf16 bends the actor's gradient most (cosine 0.935 with fp32; 0.82 for its first layer)
+  and the critic's little (0.9994); with the actor in fp32 the actor's gradient keeps a cosine of 0.99;
 * Adam runs its fused CPU kernel, and the per-step losses are summed as tensors (no ``.item()`` per step).
 """
 
@@ -29,8 +33,12 @@ from typing import Any
 import torch as th
 import torch.nn.functional as F
 
-PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
-"""The learner's arithmetic: ``fp32`` everywhere, or bf16 autocast for the matrix products."""
+PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "bf16critic")
+"""The learner's arithmetic: ``fp32`` everywhere; bf16 autocast for every matrix product (``bf16``); or bf16 for
+the critic's and the target actor's products with the actor's own forward and backward in fp32 (``bf16critic``)."""
+
+BF16_PRECISIONS: tuple[str, ...] = ("bf16", "bf16critic")
+"""The precisions that need bf16 matrix units."""
 
 _CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
@@ -62,7 +70,7 @@ def resolve_precision(
     asked for on a CPU without bf16 matrix units. Raises ``ValueError`` for an unknown precision."""
     if requested not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {requested!r}")
-    if requested == "bf16" and not (supported or cpu_bf16_units)():
+    if requested in BF16_PRECISIONS and not (supported or cpu_bf16_units)():
         log("note: this CPU has no bf16 matrix units (amx_bf16 / avx512_bf16); the learner runs in fp32")
         return "fp32"
     return requested
@@ -74,10 +82,14 @@ def _import_parent() -> type:
     return EfoldDDPG
 
 
-def make_losses(model: Any, bf16: bool) -> tuple[Callable[..., th.Tensor], Callable[..., th.Tensor]]:
+def make_losses(
+    model: Any, bf16: bool, actor_bf16: bool | None = None
+) -> tuple[Callable[..., th.Tensor], Callable[..., th.Tensor]]:
     """The critic and actor loss functions of ``model`` (an :class:`~efold_lib.train.EfoldDDPG`), plain Python
-    over its modules, ready for ``torch.compile``. ``bf16`` wraps the network calls in bf16 autocast; targets and
-    losses are formed in float32."""
+    over its modules, ready for ``torch.compile``. ``bf16`` wraps the critic's and the target networks' calls in
+    bf16 autocast; ``actor_bf16`` (default: ``bf16``) the actor's own call in the actor loss. Targets and losses are
+    formed in float32."""
+    actor_bf16 = bf16 if actor_bf16 is None else actor_bf16
     actor, critic = model.actor, model.critic
     actor_t, critic_t = model.actor_target, model.critic_target
     gamma, l2 = float(model.gamma), float(model.action_l2)
@@ -93,8 +105,9 @@ def make_losses(model: Any, bf16: bool) -> tuple[Callable[..., th.Tensor], Calla
         return F.mse_loss(q, target)
 
     def actor_loss(obs: Any) -> th.Tensor:
-        with th.autocast("cpu", dtype=th.bfloat16, enabled=bf16):
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=actor_bf16):
             pi = actor(obs)
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=bf16):
             q = critic.q1_forward(obs, pi)
         pi = pi.float()
         return -q.float().mean() + l2 * pi.pow(2).mean()
@@ -124,7 +137,7 @@ class CompiledEfoldDDPG(_import_parent()):  # type: ignore[misc]
 
     def _get_losses(self) -> tuple[Callable[..., th.Tensor], Callable[..., th.Tensor]]:
         if self._losses is None:
-            closs, aloss = make_losses(self, self.precision == "bf16")
+            closs, aloss = make_losses(self, self.precision in BF16_PRECISIONS, self.precision == "bf16")
             if self.compile_step and self.compile_fallback is None:
                 closs, aloss = th.compile(closs, dynamic=False), th.compile(aloss, dynamic=False)
             self._losses = (closs, aloss)
@@ -147,6 +160,7 @@ class CompiledEfoldDDPG(_import_parent()):  # type: ignore[misc]
         actor_loss.backward()
         self.actor.optimizer.step()
         return critic_loss.detach(), actor_loss.detach()
+
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         from stable_baselines3.common.utils import polyak_update

@@ -33,7 +33,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "algo": ("ddpg", "tqc", "sac"),
     "target_clip": ("recipe", "reward_range"),
     "goal_stats": ("her", "desired"),
-    "precision": ("fp32", "bf16"),
+    "precision": ("fp32", "bf16", "bf16critic"),
 }
 SPECIAL = ("seed", "reward", "recipe", "overrides")
 """Fields with a flag of their own below (several seeds and rewards per call) or none (bookkeeping)."""

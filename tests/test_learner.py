@@ -52,6 +52,8 @@ def test_compiled_and_bf16_steps_change_the_weights_like_the_eager_fp32_step():
         "eager": None,
         "compiled-fp32": dict(precision="fp32", compile=True),
         "eager-bf16": dict(precision="bf16", compile=False),
+        "eager-bf16critic": dict(precision="bf16critic", compile=False),
+        "eager-fp32-learner": dict(precision="fp32", compile=False),
     }.items():
         cls = EfoldDDPG if kw is None else learner.CompiledEfoldDDPG
         model = cls(
@@ -73,7 +75,14 @@ def test_compiled_and_bf16_steps_change_the_weights_like_the_eager_fp32_step():
         results[name] = _one_step_update(model, batch)
     ref, ref_loss = results["eager"]
     # Adam's first step moves every weight by about lr * sign(grad): compare the update vectors' directions
-    for name, min_cos, loss_rtol in (("compiled-fp32", 0.999, 1e-4), ("eager-bf16", 0.95, 3e-2)):
+    # eager-fp32-learner: the fast learner's step without compile (fused Adam, the losses summed as tensors): the same
+    # update to float rounding (Adam's first step divides by |g|, so a gradient near 0 may flip a weight's step)
+    for name, min_cos, loss_rtol in (
+        ("compiled-fp32", 0.999, 1e-4),
+        ("eager-fp32-learner", 0.9995, 1e-6),
+        ("eager-bf16", 0.95, 3e-2),
+        ("eager-bf16critic", 0.95, 3e-2),
+    ):
         delta, losses = results[name]
         cos = float(th.nn.functional.cosine_similarity(delta, ref, dim=0))
         assert cos > min_cos, (name, cos)

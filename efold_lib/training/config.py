@@ -175,9 +175,10 @@ class TrainConfig:
     threads: int = 1
     """torch threads of this run (two runs fill a 2-core machine)."""
     precision: str = "fp32"
-    """Arithmetic of the DDPG learner: ``"fp32"``, or ``"bf16"`` autocast for the matrix products on CPUs with bf16
-    matrix units (weights, Adam state, targets and losses stay fp32; :mod:`efold_lib.learner`). Without such units a
-    run falls back to fp32 with one printed line."""
+    """Arithmetic of the DDPG learner: ``"fp32"``; ``"bf16"`` autocast for the matrix products on CPUs with bf16
+    matrix units; or ``"bf16critic"``, bf16 for the critic's and target networks' products with the actor's own
+    gradient in fp32 (weights, Adam state, targets and losses stay fp32; :mod:`efold_lib.learner`). Without such
+    units a run falls back to fp32 with one printed line."""
     compile: bool = True
     """Compile the DDPG gradient step with ``torch.compile`` (:class:`efold_lib.learner.CompiledEfoldDDPG`; a compile
     failure falls back to eager with one printed line). ``False`` with ``precision="fp32"`` is the eager learner of
@@ -276,8 +277,8 @@ class TrainConfig:
         if g != 1.0 and not self.goal_rate:
             raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
         check_reward_lead(self.reward_lead_s, self.goal_rate)
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
+        if self.precision not in ("fp32", "bf16", "bf16critic"):
+            raise ValueError(f"precision must be fp32, bf16 or bf16critic, got {self.precision!r}")
         for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
