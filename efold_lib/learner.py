@@ -161,7 +161,6 @@ class CompiledEfoldDDPG(_import_parent()):  # type: ignore[misc]
         self.actor.optimizer.step()
         return critic_loss.detach(), actor_loss.detach()
 
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         from stable_baselines3.common.utils import polyak_update
 
