@@ -7,7 +7,6 @@ from typing import Any
 import gymnasium
 import numpy as np
 import torch as th
-from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -20,6 +19,7 @@ from efold_lib.training.extensions import (
     HumanGoalCurriculum,
     ObsGoalExtractor,
 )
+from efold_lib.training.her import EfoldHerReplayBuffer
 
 
 def make_vec_env(cfg: TrainConfig) -> VecNormalize:
@@ -93,7 +93,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
             else (cfg.episode_steps * cfg.episodes_per_cycle // cfg.n_envs, "step")
         ),
         gradient_steps=cfg.gradient_steps_per_cycle,
-        replay_buffer_class=GoalMotionHerReplayBuffer if cfg.her_goal_motion else HerReplayBuffer,
+        replay_buffer_class=GoalMotionHerReplayBuffer if cfg.her_goal_motion else EfoldHerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
         policy_kwargs=dict(
             net_arch=list(cfg.hidden),

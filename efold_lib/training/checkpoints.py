@@ -208,6 +208,8 @@ def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
                 dst[:n] = src
             buf._current_ep_start[:] = z["current_ep_start"]
             buf.pos, buf.full = pos, full
+            if hasattr(buf, "mark_changed"):  # the arrays were written by hand: drop the sampler's cache
+                buf.mark_changed()
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
         print(f"warning: {path} cannot be used ({exc}); starting with an empty buffer")
         return 0

@@ -12,7 +12,7 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3 import DDPG, SAC, HerReplayBuffer
+from stable_baselines3 import DDPG, SAC
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.common.utils import polyak_update
@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from efold_lib import goals as goals_mod
 from efold_lib.env import EfoldBlockEnv
+from efold_lib.training.her import EfoldHerReplayBuffer
 
 
 class ObsGoalExtractor(BaseFeaturesExtractor):
@@ -297,7 +298,7 @@ class HerGoalNormalize(VecNormalize):
         return out
 
 
-class GoalMotionHerReplayBuffer(HerReplayBuffer):
+class GoalMotionHerReplayBuffer(EfoldHerReplayBuffer):
     """HER ``future`` relabelling with a goal that **moves**: the block's own path, a few steps ahead.
 
     SB3's HER gives a relabelled transition ``(s_t, a_t, s_t+1)`` one frozen goal, the pose the block reached after
