@@ -16,6 +16,8 @@ measurement                what is timed
 ``policy``                 the shipped MLP, batch 1: NumPy path vs torch path (us per call)
 ``rollout_action``         a training rollout's action selection: SB3's torch ``predict`` vs EfoldDDPG's NumPy
                            actor (the *before* and *after* of that speed work)
+``her_sample``             one HER minibatch from a full 10^6-transition buffer: SB3's ``sample`` vs the cached
+                           sampler of ``EfoldHerReplayBuffer`` (and that the batches are the same)
 ``train_<recipe>``         SB3 training of each recipe after warm-up: env steps/s, gradient steps/s, the
                            ratio to the bare environment and core-seconds per 10,000 env steps (this
                            process's CPU plus the rollout collector's, where it has one)
@@ -210,6 +212,7 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
     "ddpg": {"algo": "ddpg", "compile": False},
     "ddpg_compiled": {"algo": "ddpg", "compile": True},
     "ddpg_compiled_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16"},
+    "ddpg_compiled_bf16critic": {"algo": "ddpg", "compile": True, "precision": "bf16critic"},
     "ddpg_collector": {"algo": "ddpg", "compile": True, "collector": "process"},
     "ddpg_collector_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16", "collector": "process"},
     "ddpg_1to1": {"algo": "ddpg", "gradient_steps_per_cycle": 200},
@@ -217,18 +220,21 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
     "sac": {"algo": "sac"},
 }
 """Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes) on the eager fp32 learner (the
-path before the compiled one), on the compiled fp32 and compiled bf16 learners (:mod:`efold_lib.learner`), the same
-two with the rollouts in a second process one cycle ahead (``collector = "process"``: one run on both cores), DDPG
-with SB3's default ratio of one gradient step per env step, and the stronger recipes of :mod:`efold_lib.train`."""
+path before the compiled one), on the compiled fp32, bf16 and bf16critic learners (:mod:`efold_lib.learner`), the
+compiled fp32 and bf16 ones with the rollouts in a second process one cycle ahead (``collector = "process"``: one
+run on both cores), DDPG with SB3's default ratio of one gradient step per env step, and the stronger recipes of
+:mod:`efold_lib.train`."""
 
 PROFILES: dict[str, dict[str, Any]] = {
-    "eager": {"compile": False},
+    "eager": {"compile": False, "sb3_her": True},
     "compiled": {"compile": True},
     "compiled_bf16": {"compile": True, "precision": "bf16"},
+    "compiled_bf16critic": {"compile": True, "precision": "bf16critic"},
     "twocore": {"compile": True, "precision": "bf16", "overlap": True},
 }
-"""Epoch profiles (:func:`efold_lib.profiling.profile_epoch`) of the paper's recipe: the eager learner (before), the
-compiled fp32 and bf16 learners, and one run using both cores: the bf16 learner on one, the validation overlapped in
+"""Epoch profiles (:func:`efold_lib.profiling.profile_epoch`) of the paper's recipe: the path before the speed work
+(the eager learner and SB3's HER sampler), the compiled fp32, bf16 and bf16critic learners with the cached HER
+sampler, and one run using both cores: the bf16 learner on one, the validation overlapped in
 the second process on the other (a second torch thread for the learner would compete with that validation)."""
 
 
@@ -238,12 +244,13 @@ def _m_profile(name: str, seconds: float) -> dict[str, Any]:
 
     kw = dict(PROFILES[name])
     overlap = kw.pop("overlap", False)
+    sb3_her = kw.pop("sb3_her", False)
     full = seconds >= 20  # a full-length bench profiles a whole epoch; --quick a fifth of one
     cycles, trials = (50, 50) if full else (10, 10)
     cfg = TrainConfig(
         reward="sparse", seed=0, cycles_per_epoch=cycles, val_trials=trials, val_standard_episodes=trials, **kw
     )
-    out = profile_epoch(cfg, overlap_validation=overlap)
+    out = profile_epoch(cfg, overlap_validation=overlap, sb3_her=sb3_her)
     out["cycles"] = cycles
     out["scale_to_epoch"] = 50 / cycles
     return out
@@ -314,6 +321,47 @@ def m_rollout_action(seconds: float) -> dict[str, Any]:
     }
 
 
+def m_her_sample(seconds: float) -> dict[str, Any]:
+    """One HER minibatch (256, the recipes' size) from a full buffer of the recipes' 10^6 transitions in 100-step
+    episodes: SB3's ``HerReplayBuffer.sample`` vs the cached sampler, and whether the batches are the same."""
+    import torch
+    from stable_baselines3 import HerReplayBuffer
+
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(reward="sparse", seed=0)
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    buf, rng = model.replay_buffer, np.random.default_rng(0)
+    n = buf.buffer_size
+    for store in (buf.observations, buf.next_observations):
+        for arr in store.values():
+            arr[:] = rng.standard_normal(arr.shape, dtype=np.float32)
+    buf.actions[:] = rng.uniform(-1, 1, buf.actions.shape).astype(np.float32)
+    buf.ep_start[:, 0] = (np.arange(n) // cfg.episode_steps) * cfg.episode_steps
+    buf.ep_length[:] = cfg.episode_steps
+    buf.pos, buf.full = 0, True
+    buf.mark_changed()
+    sb3 = HerReplayBuffer.sample.__get__(buf)
+    same = True
+    for seed in range(3):
+        np.random.seed(seed)
+        a = sb3(256, env=venv)
+        np.random.seed(seed)
+        b = buf.sample(256, env=venv)
+        same = same and all(
+            torch.equal(x[k], y[k])
+            for x, y in ((a.observations, b.observations), (a.next_observations, b.next_observations))
+            for k in x
+        )
+        same = same and torch.equal(a.rewards, b.rewards) and torch.equal(a.actions, b.actions)
+    sb3_rate, _ = _rate(lambda: sb3(256, env=venv), seconds / 2)
+    fast_rate, _ = _rate(lambda: buf.sample(256, env=venv), seconds / 2)
+    venv.close()
+    return {"sb3_us": 1e6 / sb3_rate, "cached_us": 1e6 / fast_rate, "speedup": fast_rate / sb3_rate, "same": same}
+
+
 def _m_teleop(sensor: str, render: bool, seconds: float) -> dict[str, Any]:
     from efold_lib.env import make_env
     from efold_lib.policies import load_policy
@@ -370,6 +418,7 @@ MEASUREMENTS: dict[str, Callable[[float], dict[str, Any]]] = {
     "reward": m_reward,
     "policy": m_policy,
     "rollout_action": m_rollout_action,
+    "her_sample": m_her_sample,
     **{f"train_{r}": (lambda s, r=r: _m_train(r, s)) for r in TRAIN_RECIPES},
     **{f"train_profile_{p}": (lambda s, p=p: _m_profile(p, s)) for p in PROFILES},
     **{f"teleop_{k}": (lambda s, k=k: _m_teleop(k, False, s)) for k in ("script", "imu", "camera")},
@@ -385,9 +434,11 @@ BUDGET_S: dict[str, float] = {
     "reward": 2,
     "policy": 4,
     "rollout_action": 3,
+    "her_sample": 4,
     "train_ddpg": 20,
     "train_ddpg_compiled": 20,
     "train_ddpg_compiled_bf16": 20,
+    "train_ddpg_compiled_bf16critic": 20,
     "train_ddpg_collector": 20,
     "train_ddpg_collector_bf16": 20,
     "train_ddpg_1to1": 20,
@@ -573,6 +624,14 @@ def bench_markdown(res: dict[str, Any]) -> str:
             f"training rollout action (DDPG, 1 env): SB3 torch predict {ra['torch_us']:.0f} us, "
             f"NumPy actor {ra['numpy_us']:.0f} us ({ra['speedup']:.1f}x; max diff "
             f"{ra['max_abs_diff']:.1e})",
+        )
+    hs = r.get("her_sample", {})
+    if "sb3_us" in hs:
+        row(
+            "her_sample",
+            f"a HER minibatch of 256 from a full 10^6-transition buffer: SB3's sample {hs['sb3_us']:.0f} us, the "
+            f"cached sampler {hs['cached_us']:.0f} us ({hs['speedup']:.1f}x; "
+            + ("the same batches)" if hs["same"] else "DIFFERENT batches)"),
         )
     for rec in TRAIN_RECIPES:
         n = f"train_{rec}"

@@ -53,12 +53,17 @@ class _Timer:
         return timed
 
 
-def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = False) -> dict[str, Any]:
+def profile_epoch(
+    cfg: Any, validate: bool = True, overlap_validation: bool = False, sb3_her: bool = False
+) -> dict[str, Any]:
     """Profile one epoch of ``cfg`` (a :class:`efold_lib.train.TrainConfig`); see the module docstring.
 
     ``overlap_validation``: the validation runs in the asynchronous validator's second process *while* the epoch
     trains (as ``TrainConfig.async_validation`` does in steady state, validating the epoch before), so the epoch's
     wall clock is the longer of the two, and the training's env steps/s is measured with the other core busy.
+
+    ``sb3_her``: minibatches from SB3's own ``HerReplayBuffer.sample`` instead of the cached sampler of
+    :class:`efold_lib.training.her.EfoldHerReplayBuffer` (the same batches; the path before that cache).
 
     Returns ``{"parts": {part: {"s", "cpu_s", "pct", "calls"}}, "epoch_s", "epoch_cpu_s", "train_s",
     "train_cpu_s", "env_steps", "gradient_steps", "learner"}``; ``pct`` is of the whole epoch (wall clock)."""
@@ -80,6 +85,10 @@ def profile_epoch(cfg: Any, validate: bool = True, overlap_validation: bool = Fa
     model.predict = timer.wrap("rollout_action", model.predict)
     buf = model.replay_buffer
     buf.add = timer.wrap("her_store", buf.add)
+    if sb3_her:
+        from stable_baselines3 import HerReplayBuffer
+
+        buf.sample = HerReplayBuffer.sample.__get__(buf)
     buf.sample = timer.wrap("her_sample", buf.sample)
     real_polyak = sb3_utils.polyak_update
     timed_polyak = timer.wrap("target_update", real_polyak)

@@ -14,6 +14,7 @@ import sys
 import pytest
 
 from efold_lib import bench
+from efold_lib.paths import DATA_DIR as DATA
 
 
 def _finite(x) -> bool:
@@ -52,6 +53,38 @@ def test_bench_collector_measurement_counts_the_workers_core_seconds():
     assert out["collector_core_s_per_10k_steps"] > 3.0
     assert out["core_s_per_10k_steps"] > out["collector_core_s_per_10k_steps"]
     assert 0.0 <= out["learner_wait_s"] < out["seconds"] and 0.0 <= out["collector_idle_s"] < out["seconds"]
+
+
+def test_bench_her_sample_compares_the_same_batches_on_a_full_buffer():
+    out = bench.run_measurement("her_sample", 0.5)
+    assert out["same"] is True  # the cached sampler's batches are SB3's, from the same random state
+    assert out["sb3_us"] > 0 and out["cached_us"] > 0
+    shipped = json.loads((DATA / "results" / "bench.json").read_text())  # a whole bench, with this row added
+    shipped["results"]["her_sample"] = out
+    md = bench.bench_markdown(shipped)
+    assert "| her_sample |" in md and "the same batches" in md
+
+
+def test_epoch_profile_can_time_sb3s_own_her_sampler(monkeypatch):
+    from stable_baselines3 import HerReplayBuffer
+
+    from efold_lib.profiling import profile_epoch
+    from efold_lib.train import TrainConfig
+
+    calls = []
+    real = HerReplayBuffer.sample
+    monkeypatch.setattr(HerReplayBuffer, "sample", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    cfg = TrainConfig(
+        reward="sparse",
+        cycles_per_epoch=1,
+        val_trials=1,
+        val_standard_episodes=1,
+        compile=False,
+        learning_starts=200,
+        buffer_size=5_000,
+    )
+    prof = profile_epoch(cfg, validate=False, sb3_her=True)
+    assert prof["parts"]["her_sample"]["calls"] == 40 and len(calls) >= 40  # SB3's sample ran for every batch
 
 
 def test_unknown_measurement_is_refused():
