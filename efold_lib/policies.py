@@ -130,11 +130,17 @@ def policy_origin(name: str) -> str:
         return ""
     line = f"{meta['run']} at epoch {meta.get('epoch', '?')}"
     sel = meta.get("selection")
-    if isinstance(sel, dict):
+    if isinstance(sel, dict) and "final_validation" in sel:  # a median-seed choice
         finals = sel.get("final_validation") or {}
         line += f", the median of {len(finals)} finished seed(s) by final validation"
         if sel.get("provisional"):
             line += f" (provisional: {sel.get('min_seeds', 3)} needed)"
+    elif isinstance(sel, dict) and "ranking" in sel:  # the run's selection rule (efold_lib.training.select_run)
+        line += (
+            f", rank 1 of {len(sel.get('ranking') or [])} on the selection trials after the screen against "
+            f"{sel.get('reference', '?')} ({len(sel.get('passed') or [])} of {len(sel.get('candidates') or [])} "
+            "candidates passed it)"
+        )
     return line
 
 

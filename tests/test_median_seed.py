@@ -107,12 +107,20 @@ def test_a_policys_origin_line_names_its_run_epoch_and_a_provisional_median(tmp_
     save_policy(
         pol, tmp_path / "final", {"run": "paper-sparse-seed1", "epoch": 200, "selection": {**sel, "provisional": False}}
     )
+    picked = {"ranking": [{"rank": 1}, {"rank": 2}], "reference": "efold-authors", "passed": ["a"]}
+    picked["candidates"] = ["a", "b", "c"]
+    save_policy(pol, tmp_path / "picked", {"run": "efold-best-seed2", "epoch": 308, "selection": picked})
     save_policy(pol, tmp_path / "bare", {"name": "bare"})
     monkeypatch.setattr(policies, "POLICIES_DIR", tmp_path)
     assert policy_origin("median") == (
         "paper-sparse-seed0 at epoch 200, the median of 1 finished seed(s) by final validation (provisional: 3 needed)"
     )
     assert policy_origin("final").endswith("by final validation")
+    # a run's selection rule (screen, then ranking) is not a median choice
+    assert policy_origin("picked") == (
+        "efold-best-seed2 at epoch 308, rank 1 of 2 on the selection trials after the screen against efold-authors "
+        "(1 of 3 candidates passed it)"
+    )
     assert policy_origin("bare") == "" and policy_origin("absent") == ""
 
 
