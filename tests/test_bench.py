@@ -65,25 +65,30 @@ def test_bench_her_sample_compares_the_same_batches_on_a_full_buffer():
     assert "| her_sample |" in md and "the same batches" in md
 
 
-def test_epoch_profile_can_time_sb3s_own_her_sampler(monkeypatch):
-    from stable_baselines3 import HerReplayBuffer
-
-    from efold_lib.profiling import profile_epoch
+def _tiny_profile_config(cycles: int):
+    """The paper's recipe on a tiny budget: ``cycles`` cycles, as many validation trials, the eager learner."""
     from efold_lib.train import TrainConfig
 
-    calls = []
-    real = HerReplayBuffer.sample
-    monkeypatch.setattr(HerReplayBuffer, "sample", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
-    cfg = TrainConfig(
+    return TrainConfig(
         reward="sparse",
-        cycles_per_epoch=1,
-        val_trials=1,
-        val_standard_episodes=1,
+        cycles_per_epoch=cycles,
+        val_trials=cycles,
+        val_standard_episodes=cycles,
         compile=False,
         learning_starts=200,
         buffer_size=5_000,
     )
-    prof = profile_epoch(cfg, validate=False, sb3_her=True)
+
+
+def test_epoch_profile_can_time_sb3s_own_her_sampler(monkeypatch):
+    from stable_baselines3 import HerReplayBuffer
+
+    from efold_lib.profiling import profile_epoch
+
+    calls = []
+    real = HerReplayBuffer.sample
+    monkeypatch.setattr(HerReplayBuffer, "sample", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    prof = profile_epoch(_tiny_profile_config(1), validate=False, sb3_her=True)
     assert prof["parts"]["her_sample"]["calls"] == 40 and len(calls) >= 40  # SB3's sample ran for every batch
 
 
@@ -140,18 +145,8 @@ def test_soak_counts_a_drop_resets_and_goes_on():
 
 def test_epoch_profile_accounts_for_the_whole_epoch():
     from efold_lib.profiling import PARTS, profile_epoch, profile_markdown
-    from efold_lib.train import TrainConfig
 
-    cfg = TrainConfig(
-        reward="sparse",
-        cycles_per_epoch=2,
-        val_trials=2,
-        val_standard_episodes=2,
-        compile=False,
-        learning_starts=200,
-        buffer_size=5_000,
-    )
-    prof = profile_epoch(cfg)
+    prof = profile_epoch(_tiny_profile_config(2))
     parts = prof["parts"]
     assert prof["env_steps"] == 2 * 2 * 100 and prof["gradient_steps"] == 2 * 40
     assert parts["env_step"]["calls"] == 400 and parts["her_sample"]["calls"] == 80
