@@ -17,9 +17,10 @@ what changes is how it runs:
   float32 before the TD target and the losses are formed). On a CPU without bf16 matrix units the learner falls
   back to fp32 with one printed line (:func:`resolve_precision`);
 * ``precision="bf16critic"``: bf16 for the critic's and the target networks' products only; the actor's own
-  forward and backward in the actor loss stay fp32. On a trained run's batch (``paper-sparse-seed2``, epoch 175,
-  4,096 transitions) full bf16 bends the actor's gradient most (cosine 0.935 with fp32; 0.82 for its first layer)
-  and the critic's little (0.9994); with the actor in fp32 the actor's gradient keeps a cosine of 0.99;
+  forward and backward in the actor loss stay fp32. On trained runs' batches (three runs, three minibatches of
+  4,096 transitions each; :mod:`efold_lib.training.grad_agreement`, ``data/results/grad_agreement.md``) full bf16
+  bends the actor's gradient most (cosine 0.80-0.99 with fp32; 0.61-0.97 for its first layer) and the critic's
+  little (0.9965-1.0); with the actor in fp32 the actor's gradient keeps a cosine of 0.992-0.997;
 * Adam runs its fused CPU kernel, and the per-step losses are summed as tensors (no ``.item()`` per step).
 """
 

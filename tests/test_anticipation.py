@@ -154,7 +154,9 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
     env.close()
 
 
-@pytest.mark.parametrize("recipe", ["efold-anticipate", "efold-anticipate-gain", "efold-anticipate-lead"])
+@pytest.mark.parametrize(
+    "recipe", ["efold-anticipate", "efold-anticipate-gain", "efold-anticipate-lead", "efold-anticipate-softlead"]
+)
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
     from efold_lib.staged import train_recipe
 
@@ -182,7 +184,8 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     assert meta["config"]["goal_rate"] is True and meta["config"]["init_from"] == parent
     gain = recipes.load_recipe(recipe).settings["goal_rate_gain"]
     assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
-    assert meta["config"]["reward_lead_s"] == (0.12 if recipe.endswith("lead") else 0.0)
+    lead = {"efold-anticipate-lead": 0.12, "efold-anticipate-softlead": 0.06}.get(recipe, 0.0)
+    assert meta["config"]["reward_lead_s"] == lead
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
@@ -480,3 +483,11 @@ def test_the_rate_gain_is_checked():
         _anticipate_cfg(goal_rate_gain=float("nan")).validate()
     with pytest.raises(ValueError, match="needs goal_rate"):
         _anticipate_cfg(goal_rate_gain=10.0, goal_rate=False).validate()
+
+
+def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate():
+    lead, soft = recipes.load_recipe("efold-anticipate-lead"), recipes.load_recipe("efold-anticipate-softlead")
+    diff = {k for k in lead.settings if lead.settings[k] != soft.settings[k]}
+    assert diff == {"reward_lead_s"} and soft.settings["reward_lead_s"] == 0.06
+    assert soft.settings_at(8)["learning_rate"] == 1e-4 and soft.settings_at(9)["learning_rate"] == 3e-5
+    assert soft.boundaries() == [8, 100]
