@@ -288,6 +288,7 @@ BUDGET_S: dict[str, float] = {
     "train_ddpg_compiled_bf16critic": 20,
     "train_ddpg_collector": 20,
     "train_ddpg_collector_bf16": 20,
+    "train_ddpg_collector_bf16critic": 20,
     "train_ddpg_1to1": 20,
     **{f"train_profile_{p}": 100 for p in PROFILES},
     "train_tqc": 20,

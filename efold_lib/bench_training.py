@@ -23,13 +23,14 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
     "ddpg_compiled_bf16critic": {"algo": "ddpg", "compile": True, "precision": "bf16critic"},
     "ddpg_collector": {"algo": "ddpg", "compile": True, "collector": "process"},
     "ddpg_collector_bf16": {"algo": "ddpg", "compile": True, "precision": "bf16", "collector": "process"},
+    "ddpg_collector_bf16critic": {"algo": "ddpg", "compile": True, "precision": "bf16critic", "collector": "process"},
     "ddpg_1to1": {"algo": "ddpg", "gradient_steps_per_cycle": 200},
     "tqc": {"algo": "tqc"},
     "sac": {"algo": "sac"},
 }
 """Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes) on the eager fp32 learner (the
 path before the compiled one), on the compiled fp32, bf16 and bf16critic learners (:mod:`efold_lib.learner`), the
-compiled fp32 and bf16 ones with the rollouts in a second process one cycle ahead (``collector = "process"``: one
+compiled fp32, bf16 and bf16critic ones with the rollouts in a second process one cycle ahead (``collector = "process"``: one
 run on both cores), DDPG with SB3's default ratio of one gradient step per env step, and the stronger recipes of
 :mod:`efold_lib.train`."""
 
