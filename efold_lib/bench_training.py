@@ -30,9 +30,9 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
 }
 """Recipes timed by the bench: the paper's DDPG (40 gradient steps per 2 episodes) on the eager fp32 learner (the
 path before the compiled one), on the compiled fp32, bf16 and bf16critic learners (:mod:`efold_lib.learner`), the
-compiled fp32, bf16 and bf16critic ones with the rollouts in a second process one cycle ahead (``collector = "process"``: one
-run on both cores), DDPG with SB3's default ratio of one gradient step per env step, and the stronger recipes of
-:mod:`efold_lib.train`."""
+compiled fp32, bf16 and bf16critic ones with the rollouts in a second process one cycle ahead
+(``collector = "process"``: one run on both cores), DDPG with SB3's default ratio of one gradient step per env step,
+and the stronger recipes of :mod:`efold_lib.train`."""
 
 PROFILES: dict[str, dict[str, Any]] = {
     "eager": {"compile": False, "sb3_her": True},

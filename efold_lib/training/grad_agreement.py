@@ -36,8 +36,6 @@ import torch as th
 
 from efold_lib.learner import BF16_PRECISIONS, cpu_bf16_units, make_losses
 
-_COLUMNS = ("critic", "actor", "actor_first_layer", "critic_loss_rel", "actor_loss_rel")
-
 
 def _flat(tensors: list[th.Tensor]) -> th.Tensor:
     return th.cat([t.reshape(-1) for t in tensors])
