@@ -48,6 +48,7 @@ import numpy as np
 
 from efold_lib.bench_training import PROFILES, TRAIN_RECIPES, _m_profile, _m_train, m_her_sample, m_rollout_action
 from efold_lib.goals import DT
+from efold_lib.profiling import call_rate
 
 __all__ = ["MEASUREMENTS", "bench_markdown", "rss_mb", "run_bench", "run_measurement", "soak"]
 
@@ -66,19 +67,6 @@ def rss_mb() -> float:
         return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):  # pragma: no cover - not Linux
         return _peak_rss_mb()
-
-
-def _rate(fn: Callable[[], Any], seconds: float, min_calls: int = 20) -> tuple[float, int]:
-    """Calls of ``fn`` per second over about ``seconds`` (after 5 warm-up calls)."""
-    for _ in range(5):
-        fn()
-    n, t0 = 0, time.perf_counter()
-    while True:
-        fn()
-        n += 1
-        if n >= min_calls and time.perf_counter() - t0 >= seconds:
-            break
-    return n / (time.perf_counter() - t0), n
 
 
 def _pct(x: np.ndarray, q: float) -> float:
@@ -101,7 +89,7 @@ def m_physics(seconds: float) -> dict[str, Any]:
         for _ in range(SUBSTEPS):
             mujoco.mj_step(model, data)
 
-    rate, n = _rate(one, seconds)
+    rate, n = call_rate(one, seconds)
     env.close()
     return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
 
@@ -114,7 +102,7 @@ def m_physics_nstep(seconds: float) -> dict[str, Any]:
     env = make_env(reward="sparse")
     env.reset(seed=0)
     model, data = env.unwrapped.model, env.unwrapped.data
-    rate, n = _rate(lambda: mujoco.mj_step(model, data, nstep=SUBSTEPS), seconds)
+    rate, n = call_rate(lambda: mujoco.mj_step(model, data, nstep=SUBSTEPS), seconds)
     env.close()
     return {"steps_per_s": rate, "us_per_step": 1e6 / rate, "calls": n}
 
@@ -131,7 +119,7 @@ def _env_rate(env: Any, seconds: float) -> tuple[float, int]:
         if term or trunc:
             env.reset()
 
-    return _rate(one, seconds)
+    return call_rate(one, seconds)
 
 
 def m_env_step(seconds: float) -> dict[str, Any]:
@@ -166,8 +154,8 @@ def m_reward(seconds: float) -> dict[str, Any]:
     q = rng.normal(size=(256, 4))
     des[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
     infos = [{}] * 256
-    vec, _ = _rate(lambda: u.compute_reward(ach, des, infos), seconds / 2)
-    loop, _ = _rate(lambda: [u.compute_reward(ach[i], des[i], {}) for i in range(256)], seconds / 2, min_calls=5)
+    vec, _ = call_rate(lambda: u.compute_reward(ach, des, infos), seconds / 2)
+    loop, _ = call_rate(lambda: [u.compute_reward(ach[i], des[i], {}) for i in range(256)], seconds / 2, min_calls=5)
     env.close()
     return {
         "batch": 256,
@@ -197,13 +185,13 @@ def m_policy(seconds: float) -> dict[str, Any]:
         a_th = pol.act_torch(obs) if hasattr(pol, "act_torch") else None
         r: dict[str, Any] = {}
         if a_np is not None:
-            r["numpy_us"] = 1e6 / _rate(lambda p=pol: p.act_numpy(obs), seconds / 4)[0]
+            r["numpy_us"] = 1e6 / call_rate(lambda p=pol: p.act_numpy(obs), seconds / 4)[0]
         if a_th is not None:
-            r["torch_us"] = 1e6 / _rate(lambda p=pol: p.act_torch(obs), seconds / 4)[0]
+            r["torch_us"] = 1e6 / call_rate(lambda p=pol: p.act_torch(obs), seconds / 4)[0]
         if a_np is not None and a_th is not None:
             r["max_abs_diff"] = float(np.max(np.abs(a_np - a_th)))
             r["numpy_speedup"] = r["torch_us"] / r["numpy_us"]
-        r["act_us"] = 1e6 / _rate(lambda p=pol: p.act(obs), seconds / 4)[0]
+        r["act_us"] = 1e6 / call_rate(lambda p=pol: p.act(obs), seconds / 4)[0]
         out[name] = r
     env.close()
     return out

@@ -9,12 +9,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _rate(fn: Any, seconds: float) -> tuple[float, int]:
-    from efold_lib.bench import _rate as rate
-
-    return rate(fn, seconds)
-
+from efold_lib.profiling import call_rate
 
 TRAIN_RECIPES: dict[str, dict[str, Any]] = {
     "ddpg": {"algo": "ddpg", "compile": False},
@@ -118,8 +113,8 @@ def m_rollout_action(seconds: float) -> dict[str, Any]:
     venv = make_vec_env(cfg)
     model = build_model(cfg, venv)
     obs = venv.reset()
-    torch_rate, _ = _rate(lambda: DDPG.predict(model, obs), seconds / 2)
-    numpy_rate, _ = _rate(lambda: model.predict(obs), seconds / 2)
+    torch_rate, _ = call_rate(lambda: DDPG.predict(model, obs), seconds / 2)
+    numpy_rate, _ = call_rate(lambda: model.predict(obs), seconds / 2)
     diff = float(np.max(np.abs(model.predict(obs)[0] - DDPG.predict(model, obs)[0])))
     venv.close()
     return {
@@ -165,7 +160,7 @@ def m_her_sample(seconds: float) -> dict[str, Any]:
             for k in x
         )
         same = same and torch.equal(a.rewards, b.rewards) and torch.equal(a.actions, b.actions)
-    sb3_rate, _ = _rate(lambda: sb3(256, env=venv), seconds / 2)
-    fast_rate, _ = _rate(lambda: buf.sample(256, env=venv), seconds / 2)
+    sb3_rate, _ = call_rate(lambda: sb3(256, env=venv), seconds / 2)
+    fast_rate, _ = call_rate(lambda: buf.sample(256, env=venv), seconds / 2)
     venv.close()
     return {"sb3_us": 1e6 / sb3_rate, "cached_us": 1e6 / fast_rate, "speedup": fast_rate / sb3_rate, "same": same}

@@ -53,6 +53,19 @@ class _Timer:
         return timed
 
 
+def call_rate(fn: Callable[[], Any], seconds: float, min_calls: int = 20) -> tuple[float, int]:
+    """Calls of ``fn`` per second over about ``seconds`` (after 5 warm-up calls), and how many were timed."""
+    for _ in range(5):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        if n >= min_calls and time.perf_counter() - t0 >= seconds:
+            break
+    return n / (time.perf_counter() - t0), n
+
+
 def profile_epoch(
     cfg: Any, validate: bool = True, overlap_validation: bool = False, sb3_her: bool = False
 ) -> dict[str, Any]:

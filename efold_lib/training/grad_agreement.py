@@ -45,6 +45,14 @@ def _cosine(a: th.Tensor, b: th.Tensor) -> float:
     return float(th.nn.functional.cosine_similarity(a.double(), b.double(), dim=0))
 
 
+def _cells(r: dict[str, float]) -> str:
+    """One row's cosines and loss changes as Markdown cells."""
+    return (
+        f"{r['critic']:.4f} | {r['actor']:.4f} | {r['actor_first_layer']:.4f} "
+        f"| {100 * r['critic_loss_rel']:.2f} % | {100 * r['actor_loss_rel']:.2f} %"
+    )
+
+
 def _gradients(model: Any, data: Any, bf16: bool, actor_bf16: bool) -> dict[str, Any]:
     """The critic's and the actor's loss and weight gradients for one minibatch (eager)."""
     closs, aloss = make_losses(model, bf16, actor_bf16)
@@ -76,9 +84,9 @@ def gradient_agreement(
     """The cosines between fp32 and each of ``precisions``' gradients on one minibatch of a checkpoint's run
     (see the module docstring). Returns ``{"checkpoint", "epoch", "transitions", "seed", "rows": {precision:
     {critic, actor, actor_first_layer, critic_loss_rel, actor_loss_rel}}}``, with a ``fp32`` row that compares
-    the fp32 step with itself (cosines 1, changes 0: the measurement's own check). Raises ``ValueError`` for an
-    unknown precision or fewer than 256 transitions; a checkpoint that fails its check raises
-    :class:`~efold_lib.training.checkpoints.CheckpointError`."""
+    the fp32 step with a second fp32 step on the same batch (cosines 1, changes 0: the measurement's own check).
+    Raises ``ValueError`` for an unknown precision or fewer than 256 transitions; a checkpoint that fails its check
+    raises :class:`~efold_lib.training.checkpoints.CheckpointError`."""
     from efold_lib.training.build import build_model, make_vec_env
     from efold_lib.training.checkpoints import read_checkpoint, restore
     from efold_lib.training.config import TrainConfig
@@ -108,7 +116,8 @@ def gradient_agreement(
         ref = _gradients(model, data, False, False)
         rows: dict[str, dict[str, float]] = {}
         for name in ("fp32", *precisions):
-            got = ref if name == "fp32" else _gradients(model, data, True, name == "bf16")
+            # fp32 is computed a second time: the row checks that the measurement itself is repeatable
+            got = _gradients(model, data, name != "fp32", name == "bf16")
             rows[name] = {
                 "critic": _cosine(ref["critic"], got["critic"]),
                 "actor": _cosine(ref["actor"], got["actor"]),
@@ -138,7 +147,7 @@ def agreement_table(checkpoints: list[str], seeds: tuple[int, ...] = (0, 1, 2), 
         f"Measured {m['utc']} on {m['machine']} ({m['cpu_count']} CPUs, {m['platform']}), torch {m.get('torch')}, "
         f"commit {str(m['git_commit'])[:10]}; bf16 units: {cpu_bf16_units()}. One minibatch of {transitions} "
         "transitions per row (HER relabelling included) from the checkpoint's own exploring rollouts; cosines "
-        "with the fp32 gradient (the fp32 step against itself gave 1 everywhere).",
+        "with the fp32 gradient (a second fp32 step on the same batch gave 1 everywhere).",
         "",
         "| checkpoint | epoch | seed | precision | critic cos | actor cos | actor first layer cos "
         "| critic loss change | actor loss change |",
@@ -154,11 +163,7 @@ def agreement_table(checkpoints: list[str], seeds: tuple[int, ...] = (0, 1, 2), 
                 if name == "fp32":
                     continue
                 spans.setdefault(name, []).append(r)
-                lines.append(
-                    f"| `{c}` | {res['epoch']} | {seed} | {name} | {r['critic']:.4f} | {r['actor']:.4f} "
-                    f"| {r['actor_first_layer']:.4f} | {100 * r['critic_loss_rel']:.2f} % "
-                    f"| {100 * r['actor_loss_rel']:.2f} % |"
-                )
+                lines.append(f"| `{c}` | {res['epoch']} | {seed} | {name} | {_cells(r)} |")
     lines.append("")
     for name, rows in spans.items():
         parts = [
@@ -179,8 +184,5 @@ def agreement_markdown(result: dict[str, Any]) -> str:
         "|---|---:|---:|---:|---:|---:|",
     ]
     for name, r in result["rows"].items():
-        lines.append(
-            f"| {name} | {r['critic']:.4f} | {r['actor']:.4f} | {r['actor_first_layer']:.4f} "
-            f"| {100 * r['critic_loss_rel']:.2f} % | {100 * r['actor_loss_rel']:.2f} % |"
-        )
+        lines.append(f"| {name} | {_cells(r)} |")
     return "\n".join(lines) + "\n"
