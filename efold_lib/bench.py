@@ -477,6 +477,7 @@ def bench_markdown(res: dict[str, Any]) -> str:
             f"steps/s ({val(n, 'gradient_steps_per_env_step'):.2f} per env step); "
             f"{100 * rt.get(n + '_vs_env', math.nan):.1f} % of the bare env's rate; "
             f"{val(n, 'core_s_per_10k_steps'):.1f} core-s per 10,000 env steps"
+            + (f"; learner {r[n]['learner']}" if "learner" in r.get(n, {}) else "")
             + (
                 f" (the learner waited {100 * val(n, 'learner_wait_s') / val(n, 'seconds'):.0f} % of the time for "
                 f"rollouts, the collector {100 * val(n, 'collector_idle_s') / val(n, 'seconds'):.0f} % for the learner)"

@@ -64,6 +64,7 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
     import torch
 
     from efold_lib.train import TrainConfig, build_model, make_vec_env
+    from efold_lib.training.loop import learner_label
 
     torch.set_num_threads(1)
     cfg = TrainConfig(reward="dense", seed=0, learning_starts=200, buffer_size=20_000, **TRAIN_RECIPES[recipe])
@@ -97,6 +98,8 @@ def _m_train(recipe: str, seconds: float) -> dict[str, Any]:
         # this process's CPU plus the collector's (its cycles taken during the timing; one in flight is not)
         "core_s_per_10k_steps": (cpu + worker_cpu) * 10_000 / max(1, n),
         "collector_core_s_per_10k_steps": worker_cpu * 10_000 / max(1, n),
+        # how the gradient steps actually ran: a CPU without bf16 units, or a failed compile, falls back
+        "learner": learner_label(model),
         **waits,
     }
 
@@ -107,6 +110,7 @@ def m_rollout_action(seconds: float) -> dict[str, Any]:
     from stable_baselines3 import DDPG
 
     from efold_lib.train import TrainConfig, build_model, make_vec_env
+    from efold_lib.training.loop import learner_label
 
     torch.set_num_threads(1)
     cfg = TrainConfig(reward="dense", seed=0, learning_starts=100, buffer_size=5_000)

@@ -43,6 +43,18 @@ def test_bench_training_measurement_reports_throughput():
     assert out["env_steps"] >= 200 and out["env_steps_per_s"] > 0
     assert out["gradient_steps_per_env_step"] == pytest.approx(0.2, rel=0.05)  # 40 per 2 x 100-step episodes
     assert out["core_s_per_10k_steps"] > 0
+    assert out["learner"] == "eager-fp32"  # the eager path before the speed work
+
+
+def test_bench_bf16_row_names_the_learner_that_ran():
+    # on a CPU without bf16 units the bf16 row runs in fp32: the row must say so, not pass it off as bf16
+    from efold_lib.learner import cpu_bf16_units
+
+    out = bench.run_measurement("train_ddpg_compiled_bf16", 0.5)
+    assert out["learner"].endswith("-bf16" if cpu_bf16_units() else "-fp32"), out["learner"]
+    results = {"train_ddpg_compiled_bf16": out}
+    res = {"results": results, "ratios": bench.ratios(results), "machine": {}, "created": "", "quick": True}
+    assert f"learner {out['learner']}" in bench.bench_markdown(res)
 
 
 def test_bench_collector_measurement_counts_the_workers_core_seconds():
