@@ -110,7 +110,6 @@ def m_rollout_action(seconds: float) -> dict[str, Any]:
     from stable_baselines3 import DDPG
 
     from efold_lib.train import TrainConfig, build_model, make_vec_env
-    from efold_lib.training.loop import learner_label
 
     torch.set_num_threads(1)
     cfg = TrainConfig(reward="dense", seed=0, learning_starts=100, buffer_size=5_000)
