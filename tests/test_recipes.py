@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 
@@ -155,6 +156,21 @@ def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys
     res = train_recipe(r, 4, ov, runs_root=tmp_path / "fresh", progress=False, checkpoints=tmp_path / "ckpt")
     assert res.epochs == 4
     assert "replay buffer: empty" in capsys.readouterr().out  # from the repository alone: no buffer there
+    # an override that changes learning names a new run: it says so where the recipe's own run of the seed exists
+    from efold_lib.training.names import OPERATIONAL
+
+    base = run_name(recipes.config(r, 4, 1, None))
+    (tmp_path / "ckpt" / base).mkdir()
+    shutil.copy2(dest / "checkpoint.pt", tmp_path / "ckpt" / base / "checkpoint.pt")  # the recipe's run, epoch 3
+    ov2 = dict(ov, epochs=1, action_l2=1.25)
+    train_recipe(r, 4, ov2, runs_root=tmp_path / "other", progress=False, checkpoints=tmp_path / "ckpt")
+    out = capsys.readouterr().out
+    changed = ", ".join(sorted(k for k in ov2 if k not in OPERATIONAL))
+    assert "action_l2" in changed and "epochs" not in changed
+    assert f"starts at epoch 1: {changed} change what a run learns" in out, out
+    assert f"does not go on with {base} (epoch 3 in" in out, out
+    train_recipe(r, 4, ov2, runs_root=tmp_path / "other", progress=False, checkpoints=tmp_path / "ckpt")
+    assert "starts at epoch 1" not in capsys.readouterr().out  # going on with its own run: no note
 
 
 def test_a_sidecar_names_its_recipe_commit_checkpoint_and_command():
