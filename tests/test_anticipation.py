@@ -332,6 +332,28 @@ def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():
         shortlist(screen, 0)
 
 
+def test_screens_of_several_seeds_tabulate_every_candidate_against_its_reference():
+    from efold_lib.evaluation.selection import screen_markdown
+
+    def row(policy, epoch, lat, mse, failures):
+        sin = [
+            {"alpha": a, "omega": w, "latency_steps": x, "mse": m}
+            for (a, w), x, m in zip([(0.5, 0.1), (1.0, 0.05)], lat, mse)
+        ]
+        return {"policy": policy, "epoch": epoch, "sinusoid": sin, "step": {"tst_steps": 10.25}, "failures": failures}
+
+    ref = row("best", None, [-2.2, -2.0], [0.015, 0.014], [])
+    s1 = {"reference": ref, "candidates": [row("a/epoch_0004", 4, [-0.34, 0.5], [0.0122, None], ["x", "y"])]}
+    s2 = {"reference": ref, "candidates": [row("b/epoch_0002", 2, [0.1, -1.0], [0.02, 0.03], [])]}
+    lines = screen_markdown({"seed 1": s1, "seed 2": s2}).splitlines()
+    assert "(0.5, 0.1) / (1, 0.05)" in lines[0] and len(lines) == 2 + 4
+    assert lines[2] == "| seed 1 | reference best | -2.20 / -2.00 | 0.0150 / 0.0140 | 10.2 | - |"
+    assert lines[3] == "| seed 1 | epoch 4 | -0.34 / +0.50 | 0.0122 / - | 10.2 | 2 |"  # a drop: no MSE
+    assert lines[5].startswith("| seed 2 | epoch 2 | +0.10 / -1.00 |") and lines[5].endswith("| 0 |")
+    with pytest.raises(ValueError):
+        screen_markdown({})
+
+
 def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_column_reads_nothing(tmp_path):
     import torch
 

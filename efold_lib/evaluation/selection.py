@@ -253,3 +253,40 @@ def shortlist(screen: dict[str, Any], n: int = 4) -> list[str]:
 
     rows = sorted(screen["candidates"], key=lambda r: (not r["passed"], mean_mse(r)))
     return [r["policy"] for r in rows[:n]]
+
+
+def screen_markdown(screens: dict[str, dict[str, Any]]) -> str:
+    """Screens of several runs (``{label: screen_policies result}``, e.g. one per seed) as one Markdown table: per
+    candidate its epoch, the sinusoid latency L and MSE in each condition, the step settling time and the number of
+    gate checks it failed; a first row per screen gives its reference. Candidates keep their screen's order."""
+    if not screens:
+        raise ValueError("no screens to tabulate")
+
+    def cells(row: dict[str, Any], key: str, digits: int) -> str:
+        vals = [c.get(key) for c in row.get("sinusoid", [])]
+        return " / ".join(
+            "-" if v is None else f"{v:+.{digits}f}" if key == "latency_steps" else f"{v:.{digits}f}" for v in vals
+        )
+
+    conds = None
+    lines = []
+    for label, screen in screens.items():
+        rows = (
+            [("reference " + str(screen["reference"]["policy"]), screen["reference"], "-")]
+            if screen.get("reference")
+            else []
+        )
+        rows += [(f"epoch {r.get('epoch')}", r, str(len(r.get("failures", [])))) for r in screen["candidates"]]
+        for name, row, failed in rows:
+            sin = row.get("sinusoid", [])
+            conds = conds or " / ".join(f"({c['alpha']:g}, {c['omega']:g})" for c in sin)
+            tst = row.get("step", {}).get("tst_steps")
+            lines.append(
+                f"| {label} | {name} | {cells(row, 'latency_steps', 2)} | {cells(row, 'mse', 4)} | "
+                f"{'-' if tst is None else f'{tst:.1f}'} | {failed} |"
+            )
+    head = [
+        f"| run | policy | L (steps): {conds} | MSE (rad²), the same cells | step t_st (steps) | checks failed |",
+        "|---|---|---|---|---:|---:|",
+    ]
+    return "\n".join(head + lines)
