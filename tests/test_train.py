@@ -746,9 +746,19 @@ def test_seed_table_compares_the_seeds_of_a_variant_at_one_epoch(tmp_path):
     curve("tqc_dense_seed3", [0.05])
     curve("ddpg_sparse_seed0_lr3e-04", [0.1, 0.5, 0.3])  # forked at epoch 4: its row there is the parent's
     curve("ddpg_sparse_seed0_upstream_goals", [0.1, 0.6])  # forked at epoch 2: its own row at epoch 4
+    curve("paper-sparse-seed0", [0.15, 0.45])  # a recipe's runs: <recipe>-seed<S>
+    curve("paper-sparse-seed1", [0.25, 0.65])
+    curve("paper-sparse-collectorprocess-seed0", [0.2, 0.55])  # an override that renames: its own variant
     lines = seed_table(4, tmp_path).splitlines()
     rows = {line.split(" | ")[0][2:]: line for line in lines[2:]}
-    assert set(rows) == {"ddpg_sparse", "ddpg_dense_recipe_clip", "ddpg_sparse_upstream_goals"}  # tqc: too short
+    assert set(rows) == {
+        "ddpg_sparse",
+        "ddpg_dense_recipe_clip",
+        "ddpg_sparse_upstream_goals",
+        "paper-sparse",
+        "paper-sparse-collectorprocess",
+    }  # tqc: too short
+    assert rows["paper-sparse"].startswith("| paper-sparse | 0, 1 | 0.55 (0.45-0.65) | 0.55 (0.45-0.65) |")
     assert rows["ddpg_sparse_upstream_goals"].startswith("| ddpg_sparse_upstream_goals | 0 | 0.60 (0.60-0.60) |")
     assert rows["ddpg_sparse"] == (
         "| ddpg_sparse | 0, 1 | 0.35 (0.20-0.50) | 0.40 (0.30-0.50) | 0.17 | 2 | 1.00 | seed 2 (2) |"

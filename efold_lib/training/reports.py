@@ -92,7 +92,8 @@ def window_table(first: int, last: int, runs: list[str] | None = None, directory
 
 
 def seed_table(epoch: int, directory: str | Path | None = None) -> str:
-    """The spread over seeds at a common budget: curves whose names differ only in ``_seed<S>`` form one variant, and
+    """The spread over seeds at a common budget: curves whose names differ only in ``_seed<S>`` (a recipe run's
+    ``-seed<S>``) form one variant, and
     each variant's runs that reached ``epoch`` are compared at their validation at that epoch.
 
     Columns: seeds compared, success@0.1 at ``epoch`` (mean, min-max), the best success@0.1 up to ``epoch`` (mean,
@@ -103,7 +104,7 @@ def seed_table(epoch: int, directory: str | Path | None = None) -> str:
     """
     groups: dict[str, dict[int, list[dict[str, str]]]] = {}
     for stem, rows in _read_curves(directory).items():
-        m = re.fullmatch(r"(.+)_seed(\d+)(.*)", stem)
+        m = re.fullmatch(r"(.+)[_-]seed(\d+)(.*)", stem)  # ddpg_sparse_seed0_lr3e-04; a recipe's paper-sparse-seed0
         if m:
             groups.setdefault(m.group(1) + m.group(3), {})[int(m.group(2))] = rows
     lines = [
