@@ -354,7 +354,7 @@ def test_screens_of_several_seeds_tabulate_every_candidate_against_its_reference
         screen_markdown({})
 
 
-def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_column_reads_nothing(tmp_path):
+def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_column_reads_nothing(tmp_path, capsys):
     import torch
 
     from efold_lib.cli import main
@@ -379,6 +379,10 @@ def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_colu
     assert main(["rate-input", "--policies", "best+lead0.2", "--out", str(tmp_path)]) == 0
     assert "| best+lead0.2 | - / - / - | +0.200 (+0.200 to +0.200) | 0.00 |" in (tmp_path / "rate_input.md").read_text()
     assert main(["rate-input", "--kept", str(tmp_path / "no-top"), "--out", str(tmp_path)]) == 2
+    # a repeated flag adds to the list, as the command written in rate_input.md repeats it: the first is read too
+    capsys.readouterr()
+    assert main(["rate-input", "--kept", str(tmp_path / "top-a"), "--kept", str(tmp_path / "top-b")]) == 2
+    assert "top-a" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("motion", [False, True])

@@ -394,7 +394,22 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         default=["anticipate", "best+lead0.1", "best+lead0.24"],
         help="policy names, paths or NAME+leadS (default: anticipate best+lead0.1 best+lead0.24)",
     )
-    r.add_argument("--kept", nargs="*", default=None, metavar="TOP_DIR", help="also every kept epoch of a run's top/")
-    r.add_argument("--checkpoint", nargs="*", default=None, metavar="CKPT", help="also a training checkpoint's actor")
+    # "extend": --kept A B and --kept A --kept B both take A and B (the command written in rate_input.md repeats it)
+    r.add_argument(
+        "--kept",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="TOP_DIR",
+        help="also every kept epoch of a run's top/",
+    )
+    r.add_argument(
+        "--checkpoint",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="CKPT",
+        help="also a training checkpoint's actor",
+    )
     r.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
     r.set_defaults(func=_cmd_rate_input)
