@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -326,8 +327,17 @@ def test_browser_camera_frames_drive_the_goal_through_the_aruco_extractor():
     # the chart's operator line is the camera reading; a step that got no new frame (a busy machine) is a gap (NaN)
     seen = [v for v in app.chart.operator if np.isfinite(v)]
     assert seen and seen[-1] == pytest.approx(0.6, abs=0.02)
+    # while the browser camera streams, the live view takes at most browser_camera_view_fps (the browser that
+    # draws it also encodes the frames): a step right after a frame skips the view, with the slider it does not
+    rec, loop = app.loop.records[-1], app.loop
+    app._last_frame_t, skipped = time.perf_counter(), app.skipped_frames
+    app._view(rec, loop)
+    assert app.skipped_frames == skipped + 1
     app.dropdown.value = "slider"
     assert not cam.enabled
+    app._last_frame_t, skipped = time.perf_counter(), app.skipped_frames
+    app._view(rec, loop)
+    assert app.skipped_frames == skipped
     app.close()
 
 

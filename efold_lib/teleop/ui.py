@@ -170,6 +170,8 @@ class TeleopApp:
         import ipywidgets as W
 
         self.view_slack_s = float(view_slack_s)
+        self.browser_camera_view_fps = 8.0
+        """The live view's top frame rate while the browser camera streams (frames/s)."""
         self.fast_render = bool(fast_render)
         if isinstance(policy, str):
             from efold_lib.policies import load_policy
@@ -594,6 +596,10 @@ class TeleopApp:
         due = loop.next_deadline
         est = self._render_est_s
         fits = due is None or loop.clock.now() + est <= due + self.view_slack_s
+        if self.browser_camera is not None and self.browser_camera.enabled:
+            # the browser that draws the view also encodes the camera's frames, on the same machine: the view
+            # takes at most browser_camera_view_fps, so the frames the policy follows are not starved
+            fits = fits and time.perf_counter() - self._last_frame_t >= 1.0 / self.browser_camera_view_fps
         if fits or time.perf_counter() - self._last_frame_t > 0.25:
             self._show_frame(timed=True)
         else:
