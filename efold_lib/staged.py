@@ -56,16 +56,19 @@ def seed_from_data(run_dir: Path, name: str, checkpoints: Path = CHECKPOINTS_DIR
     return True
 
 
-def _note_new_name(name: str, base: str, overrides: dict[str, Any], runs_root: Path, checkpoints: Path) -> None:
-    """One line when a run with learning-changing overrides starts from epoch 1 while the recipe's own run of the
-    seed exists: such overrides name a new run (:func:`efold_lib.training.names.run_name`), which does not go on
-    with the existing one. A deliberate A/B from scratch reads the same line and goes on."""
-    from efold_lib.training.names import OPERATIONAL
+def _note_new_name(run_dir: Path, base: str, overrides: dict[str, Any], checkpoints: Path) -> None:
+    """One line when a run with learning-changing overrides starts from epoch 1 while the recipe's own run ``base``
+    of the seed exists: such overrides name a new run (:func:`efold_lib.training.names.run_name`), which does not go
+    on with the existing one. A deliberate A/B from scratch reads the same line and goes on."""
+    from efold_lib.training.names import renaming_overrides
 
-    found = [d for d in (runs_root / base, checkpoints / base) if (d / "checkpoint.pt").exists()]
+    name = run_dir.name
+    if name == base or (run_dir / "checkpoint.pt").exists():
+        return
+    found = [d for d in (run_dir.parent / base, checkpoints / base) if (d / "checkpoint.pt").exists()]
     if not found:
         return
-    changed = ", ".join(sorted(k for k in overrides if k not in OPERATIONAL))
+    changed = ", ".join(renaming_overrides(overrides))
     print(
         f"note: {name} starts at epoch 1: {changed} change what a run learns, so it is a new run and does not go "
         f"on with {base} (epoch {_epoch_of(found[0])} in {found[0]})"
@@ -94,9 +97,7 @@ def train_recipe(
     name = run_name(first)
     run_dir = Path(runs_root) / name
     seed_from_data(run_dir, name, checkpoints)
-    base = run_name(config(rec, seed, 1, None))
-    if name != base and not (run_dir / "checkpoint.pt").exists():
-        _note_new_name(name, base, overrides or {}, Path(runs_root), Path(checkpoints))
+    _note_new_name(run_dir, run_name(config(rec, seed, 1, None)), overrides or {}, Path(checkpoints))
     last_epoch = int(first.epochs)
     ends = sorted({min(e, last_epoch) for e in rec.boundaries()})
     start, result = time.time(), None

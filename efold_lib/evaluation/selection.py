@@ -262,11 +262,8 @@ def screen_markdown(screens: dict[str, dict[str, Any]]) -> str:
     if not screens:
         raise ValueError("no screens to tabulate")
 
-    def cells(row: dict[str, Any], key: str, digits: int) -> str:
-        vals = [c.get(key) for c in row.get("sinusoid", [])]
-        return " / ".join(
-            "-" if v is None else f"{v:+.{digits}f}" if key == "latency_steps" else f"{v:.{digits}f}" for v in vals
-        )
+    def cells(row: dict[str, Any], key: str, spec: str) -> str:
+        return " / ".join("-" if c.get(key) is None else format(c[key], spec) for c in row.get("sinusoid", []))
 
     conds = None
     lines = []
@@ -282,7 +279,7 @@ def screen_markdown(screens: dict[str, dict[str, Any]]) -> str:
             conds = conds or " / ".join(f"({c['alpha']:g}, {c['omega']:g})" for c in sin)
             tst = row.get("step", {}).get("tst_steps")
             lines.append(
-                f"| {label} | {name} | {cells(row, 'latency_steps', 2)} | {cells(row, 'mse', 4)} | "
+                f"| {label} | {name} | {cells(row, 'latency_steps', '+.2f')} | {cells(row, 'mse', '.4f')} | "
                 f"{'-' if tst is None else f'{tst:.1f}'} | {failed} |"
             )
     head = [

@@ -559,6 +559,14 @@ class TeleopApp:
             return math.nan
         return (len(ts) - 1) / (ts[-1] - ts[0])
 
+    def _view_min_gap_s(self) -> float:
+        """The least time between two frames of the view: none, except while the browser camera streams. The browser
+        that draws the view also encodes the camera's frames on the same machine, so the view then takes at most
+        :attr:`browser_camera_view_fps` and the frames the policy follows are not starved."""
+        if self.browser_camera is not None and self.browser_camera.enabled:
+            return 1.0 / self.browser_camera_view_fps
+        return 0.0
+
     def _show_frame(self, timed: bool = False) -> None:
         if not self.render_enabled or self.render_error is not None:
             return
@@ -595,12 +603,9 @@ class TeleopApp:
         # the schedule catches up on the next steps), but at least 4 frames per second
         due = loop.next_deadline
         est = self._render_est_s
-        fits = due is None or loop.clock.now() + est <= due + self.view_slack_s
-        if self.browser_camera is not None and self.browser_camera.enabled:
-            # the browser that draws the view also encodes the camera's frames, on the same machine: the view
-            # takes at most browser_camera_view_fps, so the frames the policy follows are not starved
-            fits = fits and time.perf_counter() - self._last_frame_t >= 1.0 / self.browser_camera_view_fps
-        if fits or time.perf_counter() - self._last_frame_t > 0.25:
+        since = time.perf_counter() - self._last_frame_t
+        fits = (due is None or loop.clock.now() + est <= due + self.view_slack_s) and since >= self._view_min_gap_s()
+        if fits or since > 0.25:
             self._show_frame(timed=True)
         else:
             self.skipped_frames += 1

@@ -10,6 +10,11 @@ OPERATIONAL: tuple[str, ...] = ("epochs", "threads", "compile", "async_validatio
 """Settings that change how a run is carried out, not what it learns: overriding them does not rename the run."""
 
 
+def renaming_overrides(overrides: dict[str, Any]) -> list[str]:
+    """The overridden settings that change what a run learns, so that :func:`run_name` names them (sorted)."""
+    return sorted(k for k in overrides if k not in OPERATIONAL)
+
+
 def run_name(cfg: TrainConfig | dict[str, Any]) -> str:
     """The one name of a run: its folder under ``runs/``, its checkpoint folder under ``data/checkpoints/``, its
     curve ``data/training/<name>.csv`` and the default name of its shipped policy.
@@ -20,11 +25,8 @@ def run_name(cfg: TrainConfig | dict[str, Any]) -> str:
     d = cfg.to_json() if isinstance(cfg, TrainConfig) else cfg
     if not d.get("recipe"):
         return f"{d['algo']}-{d['reward']}-seed{d['seed']}"
-    tail = "".join(
-        f"-{k.replace('_', '')}{_name_value(v)}"
-        for k, v in sorted(d.get("overrides", {}).items())
-        if k not in OPERATIONAL
-    )
+    overrides = d.get("overrides", {})
+    tail = "".join(f"-{k.replace('_', '')}{_name_value(overrides[k])}" for k in renaming_overrides(overrides))
     return f"{d['recipe']}{tail}-seed{d['seed']}"
 
 
