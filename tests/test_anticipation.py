@@ -155,7 +155,14 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
 
 
 @pytest.mark.parametrize(
-    "recipe", ["efold-anticipate", "efold-anticipate-gain", "efold-anticipate-lead", "efold-anticipate-softlead"]
+    "recipe",
+    [
+        "efold-anticipate",
+        "efold-anticipate-gain",
+        "efold-anticipate-lead",
+        "efold-anticipate-softlead",
+        "efold-anticipate-lowpenalty",
+    ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
     from efold_lib.staged import train_recipe
@@ -184,7 +191,8 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     assert meta["config"]["goal_rate"] is True and meta["config"]["init_from"] == parent
     gain = recipes.load_recipe(recipe).settings["goal_rate_gain"]
     assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
-    lead = {"efold-anticipate-lead": 0.12, "efold-anticipate-softlead": 0.06}.get(recipe, 0.0)
+    leads = {"efold-anticipate-lead": 0.12, "efold-anticipate-softlead": 0.06, "efold-anticipate-lowpenalty": 0.06}
+    lead = leads.get(recipe, 0.0)
     assert meta["config"]["reward_lead_s"] == lead
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
@@ -517,3 +525,11 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
     assert diff == {"reward_lead_s"} and soft.settings["reward_lead_s"] == 0.06
     assert soft.settings_at(8)["learning_rate"] == 1e-4 and soft.settings_at(9)["learning_rate"] == 3e-5
     assert soft.boundaries() == [8, 100]
+
+
+def test_lowpenalty_differs_from_softlead_only_in_its_action_penalty():
+    soft, low = recipes.load_recipe("efold-anticipate-softlead"), recipes.load_recipe("efold-anticipate-lowpenalty")
+    diff = {k for k in soft.settings if soft.settings[k] != low.settings[k]}
+    assert diff == {"action_l2"} and soft.settings["action_l2"] == 1.5 and low.settings["action_l2"] == 1.0
+    assert low.settings_at(9) == dict(soft.settings_at(9), action_l2=1.0)
+    assert low.boundaries() == soft.boundaries()
