@@ -40,3 +40,30 @@ def test_block_speed_of_a_real_policy_and_of_zero_actions():
     assert s["sustained_rad_per_s_mean"] == pytest.approx(s["sustained_rad_per_step_mean"] / 0.04)
     z = block_speed("zero", amplitudes=(2.0,), trials=1, steps=40)["amplitudes"]["2"]
     assert z["drops"] == 1 or z["sustained_rad_per_step_mean"] < s["sustained_rad_per_step_mean"] / 3
+
+
+def test_the_large_step_screen_reports_the_worst_trial_and_marks_a_policy_that_never_settles():
+    from efold_lib.evaluation.speed import large_step_markdown, large_step_screen
+
+    res = large_step_screen({"authors": "efold-authors", "still": "zero"}, trials=2)
+    a = res["policies"]["authors"]
+    for amp in ("2", "3"):
+        s = [r["settling_steps"] for r in a[amp]["rows"]]
+        assert a[amp]["all_settled"] == all(x is not None for x in s)
+        assert a[amp]["settling_steps_max"] == (max(s) if a[amp]["all_settled"] else None)
+    z = res["policies"]["still"]["2"]
+    assert not z["all_settled"] and z["settling_steps_max"] is None
+    md = large_step_markdown(res).splitlines()
+    assert [line.split(" | ")[0] for line in md[2:]] == ["| authors", "| still"]
+    assert md[3].split(" | ")[1].split(" / ")[2] == "-"  # no worst settling for a record that never settles
+    with pytest.raises(ValueError, match="at least one"):
+        large_step_screen({})
+
+
+def test_the_large_steps_command_refuses_bad_input_with_one_line(capsys):
+    from efold_lib.cli import main
+
+    for argv in (["--policies", "best", "--trials", "0"], [], ["--kept", "/no/such/run/top"]):
+        assert main(["large-steps", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:")

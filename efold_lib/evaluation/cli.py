@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from efold_lib.cli import CliError, emit_json, float_arg, int_arg, load_policy_arg
+from efold_lib.cli import CliError, emit_json, float_arg, int_arg, load_policy_arg, summary_stream
 from efold_lib.common import SCREEN_SEED, SELECTION_SEED, machine_info
 from efold_lib.evaluation.parallel import ENGINES
 from efold_lib.evaluation.protocols import evaluate_policy, run_protocol, track_goals
@@ -273,6 +273,41 @@ def _cmd_rate_input(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_large_steps(args: argparse.Namespace) -> int:
+    from efold_lib.common import atomic_write
+    from efold_lib.evaluation.speed import large_step_markdown, large_step_screen
+    from efold_lib.training.diagnostics import kept_epochs
+
+    trials = int_arg(args.trials, "--trials", 1)
+    specs: dict[str, object] = {}
+    for spec in args.policies or []:
+        load_policy_arg(spec)
+        specs[spec] = spec
+    for top in args.kept or []:
+        try:
+            specs.update({f"{Path(top).parent.name} {k}": v for k, v in kept_epochs(top).items()})
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    if not specs:
+        raise CliError("give --policies and/or --kept")
+    data = large_step_screen(specs, trials=trials)
+    data["command"] = (
+        "python -m efold_lib large-steps"
+        + (" --policies " + " ".join(args.policies) if args.policies else "")
+        + "".join(f" --kept {k}" for k in args.kept or [])
+        + f" --trials {trials}"
+    )
+    data["machine"] = machine_info()
+    emit_json(data, args.json)
+    if args.markdown:
+        try:
+            atomic_write(args.markdown, large_step_markdown(data))
+        except OSError as exc:
+            raise CliError(f"cannot write {args.markdown}: {exc.strerror or exc}") from None
+    print(large_step_markdown(data), end="", file=summary_stream(args.json))
+    return 0
+
+
 def _engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
@@ -413,3 +448,21 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--out", default=str(RESULTS_DIR), help="results folder (default data/results)")
     r.set_defaults(func=_cmd_rate_input)
+
+    s = sub.add_parser(
+        "large-steps",
+        help="2 and 3 rad steps (the anticipation comparison's seeds): settling and turn speed per policy -> JSON",
+    )
+    s.add_argument("--policies", nargs="+", action="extend", default=None, help="policy names or paths")
+    s.add_argument(
+        "--kept",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="TOP_DIR",
+        help="also every kept epoch of a run's top/",
+    )
+    s.add_argument("--trials", default="10", help="trials per amplitude (default 10, seeds 60000...)")
+    s.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
+    s.add_argument("--markdown", default=None, help="also write the table here")
+    s.set_defaults(func=_cmd_large_steps)

@@ -89,3 +89,39 @@ def block_speed(
             "rows": rows,
         }
     return out
+
+
+def large_step_screen(specs: dict[str, Any], trials: int = 10, seed: int = SPEED_SEED) -> dict[str, Any]:
+    """:func:`block_speed` (2 and 3 rad) for each policy of ``specs`` (label -> policy name, path or policy), on the
+    same seeded trials, with each amplitude's worst settling step (``None`` when some trial did not settle) and
+    whether every trial settled. A JSON-ready dict; the labels keep their order."""
+    if not specs:
+        raise ValueError("large_step_screen needs at least one policy")
+    out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "dt_s": DT, "policies": {}}
+    for label, spec in specs.items():
+        res = block_speed(spec, trials=trials, seed=seed)
+        for amp in res["amplitudes"].values():
+            s = [r.get("settling_steps") for r in amp["rows"]]
+            amp["all_settled"] = all(x is not None for x in s)
+            amp["settling_steps_max"] = max(s) if amp["all_settled"] else None
+        out["policies"][label] = res["amplitudes"]
+    return out
+
+
+def large_step_markdown(screen: dict[str, Any]) -> str:
+    """One row per policy of :func:`large_step_screen`: per amplitude the settled trials, the mean and worst 5 %
+    settling (steps; '-' when some trial did not settle) and the mean sustained speed (rad/s)."""
+    amps = ("2", "3")
+    head = "| policy | " + " | ".join(f"{a} rad: settled / mean / worst t_st / rad/s" for a in amps) + " |"
+    lines = [head, "|---|" + "---|" * len(amps)]
+    for label, res in screen["policies"].items():
+        cells = []
+        for a in amps:
+            r = res[a]
+            n = len(r["rows"])
+            mean = "-" if r["settling_steps_mean"] is None else f"{r['settling_steps_mean']:.1f}"
+            worst = "-" if r["settling_steps_max"] is None else str(r["settling_steps_max"])
+            drops = f" ({r['drops']} drops)" if r["drops"] else ""
+            cells.append(f"{r['settled']}/{n} / {mean} / {worst} / {r['sustained_rad_per_s_mean']:.2f}{drops}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
