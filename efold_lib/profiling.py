@@ -10,6 +10,7 @@ process's CPU seconds (core-seconds: what a campaign of runs sharing the cores p
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from collections.abc import Callable
@@ -204,3 +205,29 @@ def profile_markdown(profiles: dict[str, dict[str, Any]]) -> str:
         "| core-seconds (process CPU) | " + " | ".join(f"{profiles[n]['epoch_cpu_s']:.1f}" for n in names) + " |"
     )
     return "\n".join(lines)
+
+
+def learner_budget(base: dict[str, Any], fast: dict[str, Any], target: float = 0.6) -> dict[str, Any]:
+    """What a validated epoch's ``target`` x ``base``'s core-seconds leaves for ``fast``'s gradient steps.
+
+    Both are :func:`profile_epoch` results. Everything but ``fast``'s ``gradient_steps`` part (env steps, rollouts,
+    HER, validation, checkpoints) is kept as measured; the budget is what remains of ``target * base`` core-seconds,
+    per epoch and per gradient step. ``floor_ratio`` is ``fast``'s epoch against ``base``'s with free gradient steps:
+    no learner reaches a ratio below it unless the rest gets cheaper too."""
+    if not (math.isfinite(target) and target > 0):
+        raise ValueError(f"target must be a finite ratio > 0, got {target!r}")
+    base_s, fast_s = float(base["epoch_cpu_s"]), float(fast["epoch_cpu_s"])
+    grad = fast["parts"]["gradient_steps"]
+    grad_s = float(grad.get("cpu_s", grad["s"]))
+    rest_s = fast_s - grad_s
+    budget_s = target * base_s - rest_s
+    n = int(fast["gradient_steps"])
+    return {
+        "target": float(target),
+        "ratio": fast_s / base_s,
+        "floor_ratio": rest_s / base_s,
+        "gradient_s": grad_s,
+        "gradient_ms_per_step": 1000.0 * grad_s / n,
+        "budget_s": budget_s,
+        "budget_ms_per_step": 1000.0 * budget_s / n if budget_s > 0 else 0.0,
+    }

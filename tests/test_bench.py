@@ -169,3 +169,18 @@ def test_epoch_profile_accounts_for_the_whole_epoch():
     assert prof["learner"] == "eager-fp32"
     table = profile_markdown({"eager": prof})
     assert all(f"| {p} |" in table for p in PARTS)
+
+
+def test_the_learner_budget_is_what_the_target_leaves_for_the_gradient_steps():
+    from efold_lib.profiling import learner_budget
+
+    base = {"epoch_cpu_s": 100.0}
+    fast = {"epoch_cpu_s": 80.0, "gradient_steps": 2000, "parts": {"gradient_steps": {"s": 31.0, "cpu_s": 30.0}}}
+    b = learner_budget(base, fast, target=0.6)
+    assert b["ratio"] == pytest.approx(0.8) and b["floor_ratio"] == pytest.approx(0.5)
+    assert b["budget_s"] == pytest.approx(10.0) and b["budget_ms_per_step"] == pytest.approx(5.0)
+    assert b["gradient_ms_per_step"] == pytest.approx(15.0)
+    none_left = learner_budget(base, fast, target=0.4)  # the rest alone costs more than 0.4 x base
+    assert none_left["budget_s"] == pytest.approx(-10.0) and none_left["budget_ms_per_step"] == 0.0
+    with pytest.raises(ValueError, match="target"):
+        learner_budget(base, fast, target=float("nan"))
