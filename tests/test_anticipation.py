@@ -162,6 +162,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-lead",
         "efold-anticipate-softlead",
         "efold-anticipate-lowpenalty",
+        "efold-anticipate-heldsteps",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -191,8 +192,13 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     assert meta["config"]["goal_rate"] is True and meta["config"]["init_from"] == parent
     gain = recipes.load_recipe(recipe).settings["goal_rate_gain"]
     assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
-    leads = {"efold-anticipate-lead": 0.12, "efold-anticipate-softlead": 0.06, "efold-anticipate-lowpenalty": 0.06}
-    lead = leads.get(recipe, 0.0)
+    lead = (
+        0.12
+        if recipe == "efold-anticipate-lead"
+        else 0.06
+        if recipe.endswith(("softlead", "penalty", "steps"))
+        else 0.0
+    )
     assert meta["config"]["reward_lead_s"] == lead
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
@@ -527,9 +533,13 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
     assert soft.boundaries() == [8, 100]
 
 
-def test_lowpenalty_differs_from_softlead_only_in_its_action_penalty():
-    soft, low = recipes.load_recipe("efold-anticipate-softlead"), recipes.load_recipe("efold-anticipate-lowpenalty")
-    diff = {k for k in soft.settings if soft.settings[k] != low.settings[k]}
-    assert diff == {"action_l2"} and soft.settings["action_l2"] == 1.5 and low.settings["action_l2"] == 1.0
-    assert low.settings_at(9) == dict(soft.settings_at(9), action_l2=1.0)
-    assert low.boundaries() == soft.boundaries()
+@pytest.mark.parametrize(
+    "recipe, changed",
+    [("efold-anticipate-lowpenalty", {"action_l2": 1.0}), ("efold-anticipate-heldsteps", {"human_fraction": 0.25})],
+)
+def test_softleads_variants_differ_from_it_in_one_setting(recipe, changed):
+    soft, var = recipes.load_recipe("efold-anticipate-softlead"), recipes.load_recipe(recipe)
+    diff = {k: var.settings[k] for k in soft.settings if soft.settings[k] != var.settings[k]}
+    assert diff == changed and set(var.settings) == set(soft.settings)
+    assert var.settings_at(9) == dict(soft.settings_at(9), **changed)
+    assert var.boundaries() == soft.boundaries()

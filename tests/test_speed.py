@@ -53,6 +53,11 @@ def test_the_large_step_screen_reports_the_worst_trial_and_marks_a_policy_that_n
         assert a[amp]["settling_steps_max"] == (max(s) if a[amp]["all_settled"] else None)
     z = res["policies"]["still"]["2"]
     assert not z["all_settled"] and z["settling_steps_max"] is None
+    from efold_lib.evaluation.speed import censored_settling
+
+    assert res["record_steps"] == 170 and censored_settling(res, "still") == 170.0  # never settles: the cap
+    t = [r["settling_steps"] for amp in ("2", "3") for r in a[amp]["rows"]]
+    assert censored_settling(res, "authors") == pytest.approx(np.mean([170 if x is None else x for x in t]))
     md = large_step_markdown(res).splitlines()
     assert [line.split(" | ")[0] for line in md[2:]] == ["| authors", "| still"]
     assert md[3].split(" | ")[1].split(" / ")[2] == "-"  # no worst settling for a record that never settles

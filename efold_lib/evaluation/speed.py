@@ -104,16 +104,31 @@ def large_step_screen(specs: dict[str, Any], trials: int = 10, seed: int = SPEED
             s = [r.get("settling_steps") for r in amp["rows"]]
             amp["all_settled"] = all(x is not None for x in s)
             amp["settling_steps_max"] = max(s) if amp["all_settled"] else None
+        out["record_steps"] = res["steps"] - res["onset"]
         out["policies"][label] = res["amplitudes"]
     return out
+
+
+def censored_settling(screen: dict[str, Any], label: str) -> float:
+    """The mean 5 % settling step over every trial of both amplitudes of ``label`` in a :func:`large_step_screen`,
+    a trial that never settles (or drops the block) counted as the record's length after the onset (170 steps):
+    one number per policy that a stall cannot leave out."""
+    cap = screen.get("record_steps", 170)
+    vals = [
+        cap if r.get("settling_steps") is None else r["settling_steps"]
+        for amp in screen["policies"][label].values()
+        for r in amp["rows"]
+    ]
+    return float(np.mean(vals))
 
 
 def large_step_markdown(screen: dict[str, Any]) -> str:
     """One row per policy of :func:`large_step_screen`: per amplitude the settled trials, the mean and worst 5 %
     settling (steps; '-' when some trial did not settle) and the mean sustained speed (rad/s)."""
     amps = ("2", "3")
-    head = "| policy | " + " | ".join(f"{a} rad: settled / mean / worst t_st / rad/s" for a in amps) + " |"
-    lines = [head, "|---|" + "---|" * len(amps)]
+    head = "| policy | " + " | ".join(f"{a} rad: settled / mean / worst t_st / rad/s" for a in amps)
+    head += f" | both, unsettled = {screen.get('record_steps', 170)} |"
+    lines = [head, "|---|" + "---|" * len(amps) + "---:|"]
     for label, res in screen["policies"].items():
         cells = []
         for a in amps:
@@ -123,5 +138,5 @@ def large_step_markdown(screen: dict[str, Any]) -> str:
             worst = "-" if r["settling_steps_max"] is None else str(r["settling_steps_max"])
             drops = f" ({r['drops']} drops)" if r["drops"] else ""
             cells.append(f"{r['settled']}/{n} / {mean} / {worst} / {r['sustained_rad_per_s_mean']:.2f}{drops}")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {censored_settling(screen, label):.1f} |")
     return "\n".join(lines) + "\n"
