@@ -389,6 +389,11 @@ def test_notebook_06_pong_in_a_real_browser(lab_and_browser):
         assert score.inner_text() != score0 and not re.search(r"t 0\.0 s", score.inner_text())
         print(f"\nPong: ball moved {moved:.0f} px in 0.6 s; score line {' '.join(score.inner_text().split())!r}")
     with step("the browser refuses the camera: a clear status line and HOLD, no traceback"):
+        # a fresh game, so that the refusal comes mid-game however long the steps above took on a loaded machine
+        # (a whole five-ball game can end in about 17 s, and an ended game says "ended", not HOLD)
+        page.locator(".widget-button", has_text=re.compile(r"^\s*New game\s*$")).first.click()
+        _until(lambda: re.search(r"t 0\.0 s", score.inner_text()), 3, "New game did not reset the score line")
+        page.locator(".widget-button", has_text=re.compile(r"^\s*Start\s*$")).first.click()
         page.locator(".efold-source select").first.select_option(label="browser webcam + printed marker")
         _until(
             lambda: "permission refused" in _status(page) and "HOLD" in _status(page),
