@@ -155,10 +155,6 @@ def compare(
         for c in sin["conditions"]:
             c.pop("per_trial", None)
         speed = block_speed(pol, trials=speed_trials)
-        for amp in speed["amplitudes"].values():
-            s = [r.get("settling_steps") for r in amp["rows"]]
-            amp["settling_steps_max"] = None if any(x is None for x in s) else max(s)
-            amp["all_settled"] = all(x is not None for x in s)
         out["results"][spec] = {
             "table2": sin["conditions"],
             "table3": stp,

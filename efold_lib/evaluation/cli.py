@@ -237,16 +237,24 @@ def _cmd_anticipation(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_rate_input(args: argparse.Namespace) -> int:
-    from efold_lib.common import atomic_write, write_json
-    from efold_lib.training.diagnostics import kept_epochs, rate_input_markdown, rate_input_rows
+def _kept_specs(tops: list[str] | None) -> dict[str, object]:
+    """Every kept epoch of each run folder's ``top/`` in ``tops``, labelled ``"<run> epoch N"``."""
+    from efold_lib.training.diagnostics import kept_epochs
 
-    specs: dict[str, object] = {p: p for p in args.policies}
-    for top in args.kept or []:
+    specs: dict[str, object] = {}
+    for top in tops or []:
         try:
             specs.update({f"{Path(top).parent.name} {k}": v for k, v in kept_epochs(top).items()})
         except ValueError as exc:
             raise CliError(str(exc)) from None
+    return specs
+
+
+def _cmd_rate_input(args: argparse.Namespace) -> int:
+    from efold_lib.common import atomic_write, write_json
+    from efold_lib.training.diagnostics import rate_input_markdown, rate_input_rows
+
+    specs: dict[str, object] = {p: p for p in args.policies} | _kept_specs(args.kept)
     from efold_lib.training.checkpoints import CheckpointError, policy_from_checkpoint
 
     for ckpt in args.checkpoint or []:
@@ -276,18 +284,11 @@ def _cmd_rate_input(args: argparse.Namespace) -> int:
 def _cmd_large_steps(args: argparse.Namespace) -> int:
     from efold_lib.common import atomic_write
     from efold_lib.evaluation.speed import large_step_markdown, large_step_screen
-    from efold_lib.training.diagnostics import kept_epochs
 
     trials = int_arg(args.trials, "--trials", 1)
-    specs: dict[str, object] = {}
     for spec in args.policies or []:
         load_policy_arg(spec)
-        specs[spec] = spec
-    for top in args.kept or []:
-        try:
-            specs.update({f"{Path(top).parent.name} {k}": v for k, v in kept_epochs(top).items()})
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
+    specs: dict[str, object] = {p: p for p in args.policies or []} | _kept_specs(args.kept)
     if not specs:
         raise CliError("give --policies and/or --kept")
     data = large_step_screen(specs, trials=trials)
@@ -306,6 +307,18 @@ def _cmd_large_steps(args: argparse.Namespace) -> int:
             raise CliError(f"cannot write {args.markdown}: {exc.strerror or exc}") from None
     print(large_step_markdown(data), end="", file=summary_stream(args.json))
     return 0
+
+
+def _kept_arg(p: argparse.ArgumentParser) -> None:
+    # "extend": --kept A B and --kept A --kept B both take A and B (the commands written in the results repeat it)
+    p.add_argument(
+        "--kept",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="TOP_DIR",
+        help="also every kept epoch of a run's top/",
+    )
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
@@ -429,15 +442,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         default=["anticipate", "best+lead0.1", "best+lead0.24"],
         help="policy names, paths or NAME+leadS (default: anticipate best+lead0.1 best+lead0.24)",
     )
-    # "extend": --kept A B and --kept A --kept B both take A and B (the command written in rate_input.md repeats it)
-    r.add_argument(
-        "--kept",
-        nargs="+",
-        action="extend",
-        default=None,
-        metavar="TOP_DIR",
-        help="also every kept epoch of a run's top/",
-    )
+    _kept_arg(r)
     r.add_argument(
         "--checkpoint",
         nargs="+",
@@ -454,14 +459,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         help="2 and 3 rad steps (the anticipation comparison's seeds): settling and turn speed per policy -> JSON",
     )
     s.add_argument("--policies", nargs="+", action="extend", default=None, help="policy names or paths")
-    s.add_argument(
-        "--kept",
-        nargs="+",
-        action="extend",
-        default=None,
-        metavar="TOP_DIR",
-        help="also every kept epoch of a run's top/",
-    )
+    _kept_arg(s)
     s.add_argument("--trials", default="10", help="trials per amplitude (default 10, seeds 60000...)")
     s.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
     s.add_argument("--markdown", default=None, help="also write the table here")

@@ -54,7 +54,8 @@ def block_speed(
 ) -> dict[str, Any]:
     """:func:`turn_speed` over ``trials`` seeded trials per amplitude (trial ``i`` uses ``seed + i``, from a block at
     0 rad). Returns per amplitude the trials and their summary: mean sustained and peak speed (rad/step and rad/s),
-    the largest sustained speed, the settled trials and their mean settling steps, and the drops."""
+    the largest sustained speed, the settled trials and their mean settling steps, whether every trial settled and
+    then the worst one's settling step (else ``None``), and the drops."""
     if trials < 1 or steps <= onset + FASTEST:
         raise ValueError(f"need trials >= 1 and steps > onset + {FASTEST}, got {trials}, {steps}")
     pol = resolve_policy(policy)
@@ -76,6 +77,7 @@ def block_speed(
             rows.append(row)
         ok = [x for x in rows if not x["dropped"]]
         settled = [x["settling_steps"] for x in ok if x["settling_steps"] is not None]
+        all_settled = len(settled) == len(rows)  # a dropped block has not settled
         sus = np.array([x["sustained_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
         peak = np.array([x["peak_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
         out["amplitudes"][f"{amp:g}"] = {
@@ -85,6 +87,8 @@ def block_speed(
             "sustained_rad_per_s_mean": float(sus.mean() / DT),
             "settled": len(settled),
             "settling_steps_mean": float(np.mean(settled)) if settled else None,
+            "all_settled": all_settled,
+            "settling_steps_max": max(settled) if all_settled else None,
             "drops": len(rows) - len(ok),
             "rows": rows,
         }
@@ -93,17 +97,12 @@ def block_speed(
 
 def large_step_screen(specs: dict[str, Any], trials: int = 10, seed: int = SPEED_SEED) -> dict[str, Any]:
     """:func:`block_speed` (2 and 3 rad) for each policy of ``specs`` (label -> policy name, path or policy), on the
-    same seeded trials, with each amplitude's worst settling step (``None`` when some trial did not settle) and
-    whether every trial settled. A JSON-ready dict; the labels keep their order."""
+    same seeded trials. A JSON-ready dict; the labels keep their order."""
     if not specs:
         raise ValueError("large_step_screen needs at least one policy")
     out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "dt_s": DT, "policies": {}}
     for label, spec in specs.items():
         res = block_speed(spec, trials=trials, seed=seed)
-        for amp in res["amplitudes"].values():
-            s = [r.get("settling_steps") for r in amp["rows"]]
-            amp["all_settled"] = all(x is not None for x in s)
-            amp["settling_steps_max"] = max(s) if amp["all_settled"] else None
         out["record_steps"] = res["steps"] - res["onset"]
         out["policies"][label] = res["amplitudes"]
     return out
