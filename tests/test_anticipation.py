@@ -163,6 +163,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-softlead",
         "efold-anticipate-lowpenalty",
         "efold-anticipate-heldsteps",
+        "efold-anticipate-slowgoals",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -196,7 +197,7 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         0.12
         if recipe == "efold-anticipate-lead"
         else 0.06
-        if recipe.endswith(("softlead", "penalty", "steps"))
+        if recipe.endswith(("softlead", "penalty", "steps", "goals"))
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
@@ -535,7 +536,11 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
 
 @pytest.mark.parametrize(
     "recipe, changed",
-    [("efold-anticipate-lowpenalty", {"action_l2": 1.0}), ("efold-anticipate-heldsteps", {"human_fraction": 0.25})],
+    [
+        ("efold-anticipate-lowpenalty", {"action_l2": 1.0}),
+        ("efold-anticipate-heldsteps", {"human_fraction": 0.25}),
+        ("efold-anticipate-slowgoals", {"human_max_speed": 2.0}),
+    ],
 )
 def test_softleads_variants_differ_from_it_in_one_setting(recipe, changed):
     soft, var = recipes.load_recipe("efold-anticipate-softlead"), recipes.load_recipe(recipe)
