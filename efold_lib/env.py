@@ -44,7 +44,7 @@ entry                      content                                              
                            frame angular velocity, ``observation[51:54]``, rotated to the
                            world; equal to ``observation[53]`` while the block lies flat)
 ``desired_goal[7]``        the goal's rate: the rate given to :meth:`EfoldBlockEnv.set_goal`  rad/s
-                           (an IMU's gyro), else the causal backward difference of the
+                           (an IMU's gyro; a goal source's ``rate_at(t)``), else the causal backward difference of the
                            goal angle, ``(g_{t+1} - g_t) / dt`` (the newest goal minus the
                            one the last step ran with; 0 after a reset). The difference
                            of a goal that changes once per step is the mean rate over
@@ -163,8 +163,9 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         render_mode: ``None`` or ``"rgb_array"``.
         width, height: size of rendered frames in pixels.
         camera: ``"side"`` (upstream's view, the goal shown as a ghost block beside the hand) or ``"top"``.
-        goal_source: default goal source for every episode (callable ``step -> angle``), or ``None``
-            for upstream's standard task (one random goal held for the episode).
+        goal_source: default goal source for every episode (callable ``step -> angle``; one with a
+            ``rate_at(step)`` method also gives the goal's measured rate), or ``None`` for upstream's standard
+            task (one random goal held for the episode).
         initial_angle: default initial block z angle (rad), or ``None`` for uniform in (-pi, pi).
         dense_bonus: ``r_b`` of the dense reward, given when the error is under 0.05 rad.
         dense_scale: ``k`` of the dense reward ``-k d + r_b`` (> 0).
@@ -425,8 +426,11 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._goal_source = source
 
     def _goal_from_source(self, t: int) -> None:
+        """The source's goal at step ``t``, with its measured rate when it has one (``rate_at``, e.g.
+        :class:`efold_lib.goal_trajectories.GivenRate`), else the env's own estimate."""
         assert self._goal_source is not None
-        self.set_goal(self._goal_source(t))
+        rate_at = getattr(self._goal_source, "rate_at", None)
+        self.set_goal(self._goal_source(t), None if rate_at is None else rate_at(t))
 
     # ------------------------------------------------------------------ reset
     def _reset_sim(self) -> bool:

@@ -17,6 +17,8 @@ goals at arbitrary step indices.
 * :class:`SequentialGoals` -- piecewise-constant held goals (validation protocol,
   see :func:`validation_goals`).
 * :class:`Recorded` -- a recorded array of goals; holds the last value past its end.
+* :class:`GivenRate` -- another trajectory's goals with a measured rate (rad/s) that the env takes instead of its
+  own estimate (a gyro's reading; a step measured at rest reads 0).
 
 The seeded human-like generator is :class:`efold_lib.goal_humanlike.HumanLike`; goal
 CSV files are :mod:`efold_lib.goal_csv`; :mod:`efold_lib.goals` re-exports all three.
@@ -41,6 +43,7 @@ __all__ = [
     "Constant",
     "SequentialGoals",
     "Recorded",
+    "GivenRate",
     "sinusoid",
     "step",
     "constant",
@@ -266,6 +269,36 @@ class Step(GoalTrajectory):
 
     def __repr__(self) -> str:
         return f"Step(t0={self.t0!r}, amplitude={self.amplitude!r}, initial={self.initial!r})"
+
+
+class GivenRate(GoalTrajectory):
+    """``inner``'s goals (rad), with the goal's rate a sensor measures, ``rate`` rad/s at every step.
+
+    An env with ``goal_rate`` reads :meth:`rate_at` and puts it in ``desired_goal[7]`` in place of its causal
+    estimate ``(g_{t+1} - g_t) / 0.04 s``. On a :class:`Step` that estimate reads ``amplitude / 0.04 s`` for the
+    step of the jump (50 rad/s for 2 rad); a gyro on a block at rest before and after it reads 0, the default.
+    """
+
+    def __init__(self, inner: GoalTrajectory, rate: float = 0.0) -> None:
+        if not isinstance(inner, GoalTrajectory):
+            raise TypeError(f"inner must be a GoalTrajectory, got {type(inner).__name__}")
+        self.inner: GoalTrajectory = inner
+        self.rate: float = _finite(rate, "rate")
+
+    def _eval(self, t: NDArray[np.int64]) -> FloatArray:
+        return self.inner._eval(t)
+
+    def rate_at(self, t: int) -> float:
+        """The measured goal rate (rad/s) at step ``t``."""
+        _as_step(t)
+        return self.rate
+
+    @property
+    def natural_length(self) -> int | None:
+        return self.inner.natural_length
+
+    def __repr__(self) -> str:
+        return f"GivenRate({self.inner!r}, rate={self.rate!r})"
 
 
 class Constant(GoalTrajectory):

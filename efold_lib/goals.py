@@ -38,6 +38,7 @@ from efold_lib.goal_humanlike import SEGMENT_KINDS, HumanLike, random_human_like
 from efold_lib.goal_trajectories import (  # noqa: F401
     Constant,
     FloatArray,
+    GivenRate,
     GoalFunction,
     GoalTrajectory,
     Recorded,
@@ -66,6 +67,7 @@ __all__ = [
     "Constant",
     "SequentialGoals",
     "Recorded",
+    "GivenRate",
     "HumanLike",
     "sinusoid",
     "step",

@@ -68,7 +68,50 @@ def test_the_large_step_screen_reports_the_worst_trial_and_marks_a_policy_that_n
 def test_the_large_steps_command_refuses_bad_input_with_one_line(capsys):
     from efold_lib.cli import main
 
-    for argv in (["--policies", "best", "--trials", "0"], [], ["--kept", "/no/such/run/top"]):
+    for argv in (
+        ["--policies", "best", "--trials", "0"],
+        [],
+        ["--kept", "/no/such/run/top"],
+        ["--policies", "best", "--step-rate", "gyro"],
+    ):
         assert main(["large-steps", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:")
+
+
+def test_a_step_with_a_given_rate_reaches_the_goal_rate_input_and_nothing_else():
+    from efold_lib.env import make_env
+    from efold_lib.goals import GivenRate, Step
+
+    seen = {}
+    for name, goal in (("difference", Step(3, 2.0)), ("zero", GivenRate(Step(3, 2.0), 0.0))):
+        env = make_env(reward="sparse", max_steps=None, goal_rate=True)
+        obs, _ = env.reset(seed=1, options={"goal_source": goal, "initial_angle": 0.0})
+        rates, angles = [obs["desired_goal"][7]], []
+        for _ in range(6):
+            obs, _, _, _, info = env.step(np.zeros(20))
+            rates.append(obs["desired_goal"][7])
+            angles.append(info["step_goal_angle"])
+        env.close()
+        seen[name] = (np.array(rates), angles)
+    d, z = seen["difference"], seen["zero"]
+    assert d[1] == z[1] == [0.0, 0.0, 0.0, 2.0, 2.0, 2.0]  # the same goals; step 3 runs with the new one
+    assert d[0][3] == pytest.approx(2.0 / 0.04) and np.count_nonzero(d[0]) == 1  # the jump, for one step
+    assert np.all(z[0] == 0.0)
+    with pytest.raises(ValueError, match="rate"):
+        GivenRate(Step(3, 2.0), float("nan"))
+    with pytest.raises(TypeError, match="GoalTrajectory"):
+        GivenRate(lambda t: 0.0)
+
+
+def test_the_step_rate_changes_only_what_policies_with_the_rate_input_see():
+    from efold_lib.evaluation.speed import large_step_screen
+
+    specs = {"authors": "efold-authors", "anticipate": "anticipate"}
+    d = large_step_screen(specs, trials=1, step_rate="difference")
+    z = large_step_screen(specs, trials=1, step_rate="zero")
+    assert d["step_rate"] == "difference" and z["step_rate"] == "zero"
+    assert d["policies"]["authors"] == z["policies"]["authors"]  # 7-entry goals: the rate never reaches it
+    assert d["policies"]["anticipate"] != z["policies"]["anticipate"]  # it reads the rate: the spike changes it
+    with pytest.raises(ValueError, match="step_rate"):
+        block_speed("efold-authors", trials=1, step_rate="gyro")

@@ -32,6 +32,7 @@ from efold_lib.evaluation.selection import (
     rank_policies,
     screen_policies,
 )
+from efold_lib.evaluation.speed import STEP_RATES
 from efold_lib.evaluation.trials import DEFAULT_SEED, DEFAULT_TRIALS, PROTOCOLS
 from efold_lib.paper import load_paper_tables
 from efold_lib.paths import RESULTS_DIR
@@ -291,12 +292,12 @@ def _cmd_large_steps(args: argparse.Namespace) -> int:
     specs: dict[str, object] = {p: p for p in args.policies or []} | _kept_specs(args.kept)
     if not specs:
         raise CliError("give --policies and/or --kept")
-    data = large_step_screen(specs, trials=trials)
+    data = large_step_screen(specs, trials=trials, step_rate=args.step_rate)
     data["command"] = (
         "python -m efold_lib large-steps"
         + (" --policies " + " ".join(args.policies) if args.policies else "")
         + "".join(f" --kept {k}" for k in args.kept or [])
-        + f" --trials {trials}"
+        + f" --trials {trials} --step-rate {args.step_rate}"
     )
     data["machine"] = machine_info()
     emit_json(data, args.json)
@@ -461,6 +462,12 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--policies", nargs="+", action="extend", default=None, help="policy names or paths")
     _kept_arg(s)
     s.add_argument("--trials", default="10", help="trials per amplitude (default 10, seeds 60000...)")
+    s.add_argument(
+        "--step-rate",
+        choices=STEP_RATES,
+        default="difference",
+        help="the steps' goal rate: the env's estimate (default; the jump reads amplitude / 0.04 s) or 0, as a gyro",
+    )
     s.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
     s.add_argument("--markdown", default=None, help="also write the table here")
     s.set_defaults(func=_cmd_large_steps)

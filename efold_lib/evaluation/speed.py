@@ -16,10 +16,15 @@ import numpy as np
 from efold_lib.common import DT, SPEED_SEED
 from efold_lib.evaluation.rollouts import rollout
 from efold_lib.evaluation.trials import resolve_policy
-from efold_lib.goals import Step
+from efold_lib.goals import GivenRate, Step
 
 FASTEST: int = 10
 """Steps averaged for a trial's sustained speed."""
+
+STEP_RATES: tuple[str, ...] = ("difference", "zero")
+"""How a step's goal rate reaches a policy with ``goal_rate``: ``difference``, the env's causal estimate (the jump
+reads ``amplitude / 0.04 s`` for one step); ``zero``, measured as a gyro on a block at rest before and after it
+(:class:`efold_lib.goal_trajectories.GivenRate`). Policies without the rate input see the same either way."""
 
 
 def turn_speed(angle: np.ndarray, onset: int, amplitude: float, fastest: int = FASTEST) -> dict[str, Any]:
@@ -51,13 +56,17 @@ def block_speed(
     steps: int = 180,
     onset: int = 10,
     seed: int = SPEED_SEED,
+    step_rate: str = "difference",
 ) -> dict[str, Any]:
     """:func:`turn_speed` over ``trials`` seeded trials per amplitude (trial ``i`` uses ``seed + i``, from a block at
-    0 rad). Returns per amplitude the trials and their summary: mean sustained and peak speed (rad/step and rad/s),
-    the largest sustained speed, the settled trials and their mean settling steps, whether every trial settled and
-    then the worst one's settling step (else ``None``), and the drops."""
+    0 rad), the step's rate given as ``step_rate`` (:data:`STEP_RATES`). Returns per amplitude the trials and their
+    summary: mean sustained and peak speed (rad/step and rad/s), the largest sustained speed, the settled trials and
+    their mean settling steps, whether every trial settled and then the worst one's settling step (else ``None``),
+    and the drops."""
     if trials < 1 or steps <= onset + FASTEST:
         raise ValueError(f"need trials >= 1 and steps > onset + {FASTEST}, got {trials}, {steps}")
+    if step_rate not in STEP_RATES:
+        raise ValueError(f"step_rate must be one of {', '.join(STEP_RATES)}, got {step_rate!r}")
     pol = resolve_policy(policy)
     out: dict[str, Any] = {
         "seed": int(seed),
@@ -65,12 +74,14 @@ def block_speed(
         "steps": int(steps),
         "onset": int(onset),
         "dt_s": DT,
+        "step_rate": step_rate,
         "amplitudes": {},
     }
     for amp in amplitudes:
         rows = []
         for i in range(trials):
-            r = rollout(pol, Step(onset, float(amp)), steps, reward="sparse", seed=int(seed) + i, initial_angle=0.0)
+            goal = Step(onset, float(amp)) if step_rate == "difference" else GivenRate(Step(onset, float(amp)), 0.0)
+            r = rollout(pol, goal, steps, reward="sparse", seed=int(seed) + i, initial_angle=0.0)
             row = {"seed": int(seed) + i, "dropped": r.dropped or r.diverged or r.steps < steps}
             if not row["dropped"]:
                 row.update(turn_speed(r.angle, onset, float(amp)))
@@ -95,14 +106,16 @@ def block_speed(
     return out
 
 
-def large_step_screen(specs: dict[str, Any], trials: int = 10, seed: int = SPEED_SEED) -> dict[str, Any]:
+def large_step_screen(
+    specs: dict[str, Any], trials: int = 10, seed: int = SPEED_SEED, step_rate: str = "difference"
+) -> dict[str, Any]:
     """:func:`block_speed` (2 and 3 rad) for each policy of ``specs`` (label -> policy name, path or policy), on the
-    same seeded trials. A JSON-ready dict; the labels keep their order."""
+    same seeded trials, the steps' rate given as ``step_rate``. A JSON-ready dict; the labels keep their order."""
     if not specs:
         raise ValueError("large_step_screen needs at least one policy")
-    out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "dt_s": DT, "policies": {}}
+    out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "dt_s": DT, "step_rate": step_rate, "policies": {}}
     for label, spec in specs.items():
-        res = block_speed(spec, trials=trials, seed=seed)
+        res = block_speed(spec, trials=trials, seed=seed, step_rate=step_rate)
         out["record_steps"] = res["steps"] - res["onset"]
         out["policies"][label] = res["amplitudes"]
     return out
