@@ -44,8 +44,9 @@ entry                      content                                              
                            frame angular velocity, ``observation[51:54]``, rotated to the
                            world; equal to ``observation[53]`` while the block lies flat)
 ``desired_goal[7]``        the goal's rate: the rate given to :meth:`EfoldBlockEnv.set_goal`  rad/s
-                           (an IMU's gyro; a goal source's ``rate_at(t)``), else the causal backward difference of the
-                           goal angle, ``(g_{t+1} - g_t) / dt`` (the newest goal minus the
+                           (an IMU's gyro) or by a goal source's ``rate_at(t)``, else
+                           the causal backward difference of the goal angle,
+                           ``(g_{t+1} - g_t) / dt`` (the newest goal minus the
                            one the last step ran with; 0 after a reset). The difference
                            of a goal that changes once per step is the mean rate over
                            that step, half a step (20 ms) behind the newest goal.
