@@ -239,6 +239,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.default_goal_source = goal_source
         self.default_initial_angle = initial_angle
         self._goal_source: GoalSource | None = None
+        self._source_rate_at: Callable[[int], float] | None = None  # the source's measured rate, if it has one
         self._renderers: dict[tuple[int, int, bool], mujoco.Renderer] = {}
         super().__init__(
             target_position="ignore",
@@ -423,14 +424,15 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         return self._get_obs()
 
     def set_goal_source(self, source: GoalSource | None) -> None:
-        """Drive the goal from ``source(step)`` from the next step on (``None``: keep the current goal)."""
+        """Drive the goal from ``source(step)`` from the next step on (``None``: keep the current goal). A source
+        with a ``rate_at(step)`` method (:class:`efold_lib.goal_trajectories.GivenRate`) also gives the goal's
+        measured rate; otherwise the env estimates it."""
         self._goal_source = source
+        self._source_rate_at = getattr(source, "rate_at", None)
 
     def _goal_from_source(self, t: int) -> None:
-        """The source's goal at step ``t``, with its measured rate when it has one (``rate_at``, e.g.
-        :class:`efold_lib.goal_trajectories.GivenRate`), else the env's own estimate."""
         assert self._goal_source is not None
-        rate_at = getattr(self._goal_source, "rate_at", None)
+        rate_at = self._source_rate_at
         self.set_goal(self._goal_source(t), None if rate_at is None else rate_at(t))
 
     # ------------------------------------------------------------------ reset
@@ -478,7 +480,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._t = 0
         self._yaw = float(quat_yaw(qpos[3:]))
         self._angle = self._yaw if initial is None else initial + float(wrap_angle(self._yaw - initial))
-        self._goal_source = options.get("goal_source", self.default_goal_source)
+        self.set_goal_source(options.get("goal_source", self.default_goal_source))
         if self._goal_source is not None:
             self._goal_from_source(0)
         elif "goal_angle" in options:

@@ -115,3 +115,25 @@ def test_the_step_rate_changes_only_what_policies_with_the_rate_input_see():
     assert d["policies"]["anticipate"] != z["policies"]["anticipate"]  # it reads the rate: the spike changes it
     with pytest.raises(ValueError, match="step_rate"):
         block_speed("efold-authors", trials=1, step_rate="gyro")
+
+
+def test_the_censored_window_averages_a_runs_kept_epochs_in_the_span():
+    from efold_lib.evaluation.speed import censored_settling_window
+
+    def trials(*settle):
+        return {"2": {"rows": [{"settling_steps": x} for x in settle]}}
+
+    screen = {
+        "record_steps": 170,
+        "policies": {
+            "best": trials(10, 10),
+            "r epoch 2": trials(20, None),  # (20 + 170) / 2 = 95
+            "r epoch 8": trials(30, 40),  # 35
+            "r epoch 10": trials(50, 50),  # 50
+            "r2 epoch 8": trials(1, 1),  # another run: never counted for "r"
+        },
+    }
+    assert censored_settling_window(screen, "r", 8, 16) == {"mean": 42.5, "epochs": [8, 10]}
+    assert censored_settling_window(screen, "r", 2, 8) == {"mean": 65.0, "epochs": [2, 8]}
+    with pytest.raises(ValueError, match="no kept epoch"):
+        censored_settling_window(screen, "r", 12, 16)

@@ -79,8 +79,8 @@ def block_speed(
     }
     for amp in amplitudes:
         rows = []
+        goal = Step(onset, float(amp)) if step_rate == "difference" else GivenRate(Step(onset, float(amp)), 0.0)
         for i in range(trials):
-            goal = Step(onset, float(amp)) if step_rate == "difference" else GivenRate(Step(onset, float(amp)), 0.0)
             r = rollout(pol, goal, steps, reward="sparse", seed=int(seed) + i, initial_angle=0.0)
             row = {"seed": int(seed) + i, "dropped": r.dropped or r.diverged or r.steps < steps}
             if not row["dropped"]:
@@ -132,6 +132,21 @@ def censored_settling(screen: dict[str, Any], label: str) -> float:
         for r in amp["rows"]
     ]
     return float(np.mean(vals))
+
+
+def censored_settling_window(screen: dict[str, Any], run: str, first: int, last: int) -> dict[str, Any]:
+    """:func:`censored_settling` averaged over the kept epochs ``first..last`` (both included) of ``run`` in a
+    :func:`large_step_screen` of ``--kept`` folders (labels ``"<run> epoch N"``): the mean, and the epochs it spans.
+    The number the large-step A/Bs of ``docs/anticipation.md`` compare."""
+    epochs = {
+        int(label.rsplit(" epoch ", 1)[1]): label
+        for label in screen["policies"]
+        if label.startswith(f"{run} epoch ") and label.rsplit(" epoch ", 1)[1].isdigit()
+    }
+    span = sorted(e for e in epochs if first <= e <= last)
+    if not span:
+        raise ValueError(f"no kept epoch of {run} in {first}-{last} in this screen")
+    return {"mean": float(np.mean([censored_settling(screen, epochs[e]) for e in span])), "epochs": span}
 
 
 def large_step_markdown(screen: dict[str, Any]) -> str:
