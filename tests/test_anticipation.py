@@ -164,6 +164,8 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-lowpenalty",
         "efold-anticipate-heldsteps",
         "efold-anticipate-slowgoals",
+        "efold-anticipate-lead-realgoals",
+        "efold-anticipate-softlead-realgoals",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -195,12 +197,13 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
     assert meta["config"]["goal_rate_gain"] == gain and gain == (10.0 if recipe.endswith("gain") else 1.0)
     lead = (
         0.12
-        if recipe == "efold-anticipate-lead"
+        if recipe.startswith("efold-anticipate-lead")
         else 0.06
         if recipe.endswith(("softlead", "penalty", "steps", "goals"))
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
+    assert meta["config"]["her_reward_lead"] is (not recipe.endswith("realgoals"))
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
@@ -535,16 +538,76 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
 
 
 @pytest.mark.parametrize(
-    "recipe, changed",
+    "parent, recipe, changed",
     [
-        ("efold-anticipate-lowpenalty", {"action_l2": 1.0}),
-        ("efold-anticipate-heldsteps", {"human_fraction": 0.25}),
-        ("efold-anticipate-slowgoals", {"human_max_speed": 2.0}),
+        ("efold-anticipate-softlead", "efold-anticipate-lowpenalty", {"action_l2": 1.0}),
+        ("efold-anticipate-softlead", "efold-anticipate-heldsteps", {"human_fraction": 0.25}),
+        ("efold-anticipate-softlead", "efold-anticipate-slowgoals", {"human_max_speed": 2.0}),
+        ("efold-anticipate-softlead", "efold-anticipate-softlead-realgoals", {"her_reward_lead": False}),
+        ("efold-anticipate-lead", "efold-anticipate-lead-realgoals", {"her_reward_lead": False}),
     ],
 )
-def test_softleads_variants_differ_from_it_in_one_setting(recipe, changed):
-    soft, var = recipes.load_recipe("efold-anticipate-softlead"), recipes.load_recipe(recipe)
+def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent, recipe, changed):
+    soft, var = recipes.load_recipe(parent), recipes.load_recipe(recipe)
     diff = {k: var.settings[k] for k in soft.settings if soft.settings[k] != var.settings[k]}
     assert diff == changed and set(var.settings) == set(soft.settings)
     assert var.settings_at(9) == dict(soft.settings_at(9), **changed)
     assert var.boundaries() == soft.boundaries()
+
+
+@pytest.mark.parametrize("motion", [False, True])
+def test_relabelled_goals_scored_without_the_lead_keep_their_rate(motion):
+    """``her_reward_lead=False``: a relabelled transition's reward is the env's reward of its pose with the rate read
+    as 0, while the goal the networks see still carries the block's rate; with the default the reward is led by that
+    rate. The draws, goals and observations are the same either way."""
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    samples, venvs = {}, []
+    for led in (True, False):
+        cfg = TrainConfig(
+            reward="sparse",
+            goal_rate=True,
+            reward_lead_s=0.12,
+            her_reward_lead=led,
+            her_goal_motion=motion,
+            human_goals=True,
+            human_max_speed=5.0,
+            episode_steps=40,
+            buffer_size=1000,
+            learning_starts=10_000,  # collect only: no gradient step
+            hidden=(16,),
+            compile=False,
+            seed=3,
+        )
+        venvs.append(make_vec_env(cfg))
+        model = build_model(cfg, venvs[-1])
+        model.learn(total_timesteps=160, reset_num_timesteps=False)  # four finished episodes
+        buf = model.replay_buffer
+        rows = np.arange(0, 160)
+        np.random.seed(0)
+        out = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
+        goal = out.observations["desired_goal"].numpy()
+        achieved = buf.next_observations["achieved_goal"][rows, 0]
+        unled = goal.copy()
+        unled[:, 7] = 0.0
+        env = venvs[-1].envs[0].unwrapped
+        want = env.compute_reward(achieved, goal if led else unled, None)
+        np.testing.assert_array_equal(out.rewards.numpy()[:, 0], want.astype(np.float32))
+        samples[led] = (goal, out.observations["observation"].numpy(), out.rewards.numpy()[:, 0])
+    np.testing.assert_array_equal(samples[True][0], samples[False][0])  # the same relabelled goals, rate included
+    np.testing.assert_array_equal(samples[True][1], samples[False][1])
+    assert np.abs(samples[True][0][:, 7]).max() > 1.0  # the block moved: relabelled goals carry its rate
+    assert (samples[True][2] != samples[False][2]).sum() >= 5  # and the lead changes some of their rewards
+    for v in venvs:
+        v.close()
+
+
+def test_her_reward_lead_off_needs_a_reward_lead():
+    from efold_lib.train import TrainConfig
+
+    with pytest.raises(ValueError, match="needs reward_lead_s > 0"):
+        TrainConfig(goal_rate=True, her_reward_lead=False).validate()
+    with pytest.raises(ValueError, match="her_reward_lead must be True or False"):
+        TrainConfig(goal_rate=True, reward_lead_s=0.06, her_reward_lead="no").validate()
+    TrainConfig(goal_rate=True, reward_lead_s=0.06, her_reward_lead=False).validate()
+

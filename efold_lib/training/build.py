@@ -94,7 +94,12 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
         ),
         gradient_steps=cfg.gradient_steps_per_cycle,
         replay_buffer_class=GoalMotionHerReplayBuffer if cfg.her_goal_motion else EfoldHerReplayBuffer,
-        replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy="future"),
+        replay_buffer_kwargs=dict(
+            n_sampled_goal=cfg.her_k,
+            goal_selection_strategy="future",
+            # only where it is used, so the buffers of runs before the field are built exactly as they were
+            **({} if cfg.her_reward_lead else {"her_reward_lead": False}),
+        ),
         policy_kwargs=dict(
             net_arch=list(cfg.hidden),
             features_extractor_class=ObsGoalExtractor,

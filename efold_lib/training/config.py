@@ -156,6 +156,13 @@ class TrainConfig:
     ``reward_lead_s``; a relabelled goal is led by the block's own rate), so being where the goal is going pays and
     the rate becomes worth reading. The validation still scores the goal itself. 0.0 (every run before this field):
     the paper's reward. A resume with another value re-scores the restored buffer's stored rewards."""
+    her_reward_lead: bool = True
+    """With ``reward_lead_s > 0``: whether HER's relabelled goals are scored with the lead too. ``True`` (every run
+    before this field): a relabelled goal carries the block's own rate at the step it was reached, and the reward
+    asks the block to be ``reward_lead_s * rate`` past that pose. ``False``: relabelled goals are scored against the
+    pose itself (their rate read as 0 by the reward only; the networks still see the block's rate), so only the
+    real goals, the ones the goal source moves, pay for leading
+    (:class:`efold_lib.training.her.EfoldHerReplayBuffer`). Real transitions keep the env's led reward either way."""
     init_from: str = ""
     """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
     ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
@@ -222,6 +229,17 @@ class TrainConfig:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
 
+    def _validate_rate_settings(self) -> None:
+        """The settings that read the goal's rate: its input gain, the reward's lead and HER's share of it."""
+        g = finite_or_none(self.goal_rate_gain)
+        if g is None or not 0.0 < g <= 1000.0:
+            raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {self.goal_rate_gain!r}")
+        if g != 1.0 and not self.goal_rate:
+            raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
+        check_reward_lead(self.reward_lead_s, self.goal_rate)
+        if self.her_reward_lead is False and not self.reward_lead_s:
+            raise ValueError("her_reward_lead = False scores HER's goals without a lead: it needs reward_lead_s > 0")
+
     def validate(self) -> None:
         if self.reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be dense or sparse, got {self.reward!r}")
@@ -271,15 +289,10 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        g = finite_or_none(self.goal_rate_gain)
-        if g is None or not 0.0 < g <= 1000.0:
-            raise ValueError(f"goal_rate_gain must be a number in (0, 1000], got {self.goal_rate_gain!r}")
-        if g != 1.0 and not self.goal_rate:
-            raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
-        check_reward_lead(self.reward_lead_s, self.goal_rate)
+        self._validate_rate_settings()
         if self.precision not in ("fp32", "bf16", "bf16critic"):
             raise ValueError(f"precision must be fp32, bf16 or bf16critic, got {self.precision!r}")
-        for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
+        for name in ("compile", "async_validation", "goal_rate", "her_goal_motion", "her_reward_lead"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.init_from, str) or not re.fullmatch(f"{NAME_PATTERN}|", self.init_from):

@@ -329,7 +329,7 @@ class GoalMotionHerReplayBuffer(EfoldHerReplayBuffer):
         here = (batch_indices - start) % self.buffer_size
         j = np.random.randint(here, length)
         self._next_goal_rows = (np.minimum(j + 1, length - 1) + start) % self.buffer_size
-        return self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
+        return self.remember_goals(self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices])
 
     def _get_virtual_samples(
         self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None

@@ -9,6 +9,11 @@ times per cycle although the set can only change when a transition is added.
 (``np.random.choice(valid, size, replace=True)`` is ``valid[np.random.randint(0, len(valid), size)]``, the same
 draw from NumPy's global generator), so every minibatch is bit for bit SB3's. Relabelling, rewards and
 normalisation are SB3's own methods, unchanged.
+
+One option changes the rewards of relabelled goals: with ``her_reward_lead=False`` (``TrainConfig.her_reward_lead``,
+for envs with a reward lead) a relabelled goal is scored against the pose it names, with its rate read as 0 by the
+reward only, so HER's goals do not pay for carrying the block's speed past the pose it reached. The goal the
+networks see keeps the block's rate, and the minibatch is otherwise SB3's.
 """
 
 from __future__ import annotations
@@ -28,9 +33,13 @@ class EfoldHerReplayBuffer(HerReplayBuffer):
     Every method that writes ``ep_length`` through the buffer (``add``, ``truncate_last_trajectory``) drops the
     cache; code that writes the arrays directly (loading a saved buffer) calls :meth:`mark_changed`."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, her_reward_lead: bool = True, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._valid: np.ndarray | None = None
+        if not isinstance(her_reward_lead, bool):
+            raise ValueError(f"her_reward_lead must be True or False, got {her_reward_lead!r}")
+        self.her_reward_lead = her_reward_lead
+        self._raw_goals: np.ndarray | None = None  # the last relabelled goals, raw, when they are re-scored
 
     def mark_changed(self) -> None:
         """Forget the cached set of sampleable transitions (after writing the buffer's arrays by hand)."""
@@ -78,3 +87,30 @@ class EfoldHerReplayBuffer(HerReplayBuffer):
             dones=th.cat((real.dones, virtual.dones)),
             rewards=th.cat((real.rewards, virtual.rewards)),
         )
+
+    def remember_goals(self, goals: np.ndarray) -> np.ndarray:
+        """Keep a minibatch's raw relabelled goals for :meth:`_get_virtual_samples` (only where it re-scores them);
+        every ``_sample_goals`` returns through it."""
+        if not self.her_reward_lead:
+            self._raw_goals = goals
+        return goals
+
+    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        return self.remember_goals(super()._sample_goals(batch_indices, env_indices))
+
+    def _get_virtual_samples(
+        self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
+    ) -> DictReplayBufferSamples:
+        samples = super()._get_virtual_samples(batch_indices, env_indices, env)
+        if self.her_reward_lead:
+            return samples
+        goals, self._raw_goals = self._raw_goals, None
+        assert goals is not None and self.env is not None
+        if goals.shape[-1] != 8:
+            raise ValueError("her_reward_lead=False reads the goal's rate: desired goals need 8 entries (goal_rate)")
+        unled = goals.copy()
+        unled[..., 7] = 0.0  # the reward's lead is reward_lead_s * rate: a rate of 0 scores the pose itself
+        achieved = self.next_observations["achieved_goal"][batch_indices, env_indices]
+        rewards = self.env.env_method("compute_reward", achieved, unled, None, indices=[0])[0]
+        rewards = np.asarray(rewards, dtype=np.float32).reshape(-1, 1)
+        return samples._replace(rewards=self.to_torch(self._normalize_reward(rewards, env)))  # as SB3 does
