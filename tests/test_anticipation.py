@@ -166,6 +166,8 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-slowgoals",
         "efold-anticipate-lead-realgoals",
         "efold-anticipate-softlead-realgoals",
+        "efold-anticipate-lead-path",
+        "efold-anticipate-softlead-path",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -199,11 +201,12 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         0.12
         if recipe.startswith("efold-anticipate-lead")
         else 0.06
-        if recipe.endswith(("softlead", "penalty", "steps", "goals"))
+        if recipe.endswith(("softlead", "penalty", "steps", "goals", "path"))
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
-    assert meta["config"]["her_reward_lead"] is (not recipe.endswith("realgoals"))
+    mode = "pose" if recipe.endswith("realgoals") else "path" if recipe.endswith("path") else "rate"
+    assert meta["config"]["her_lead"] == mode
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
@@ -543,8 +546,10 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
         ("efold-anticipate-softlead", "efold-anticipate-lowpenalty", {"action_l2": 1.0}),
         ("efold-anticipate-softlead", "efold-anticipate-heldsteps", {"human_fraction": 0.25}),
         ("efold-anticipate-softlead", "efold-anticipate-slowgoals", {"human_max_speed": 2.0}),
-        ("efold-anticipate-softlead", "efold-anticipate-softlead-realgoals", {"her_reward_lead": False}),
-        ("efold-anticipate-lead", "efold-anticipate-lead-realgoals", {"her_reward_lead": False}),
+        ("efold-anticipate-softlead", "efold-anticipate-softlead-realgoals", {"her_lead": "pose"}),
+        ("efold-anticipate-lead", "efold-anticipate-lead-realgoals", {"her_lead": "pose"}),
+        ("efold-anticipate-softlead", "efold-anticipate-softlead-path", {"her_lead": "path"}),
+        ("efold-anticipate-lead", "efold-anticipate-lead-path", {"her_lead": "path"}),
     ],
 )
 def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent, recipe, changed):
@@ -555,59 +560,106 @@ def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent,
     assert var.boundaries() == soft.boundaries()
 
 
-@pytest.mark.parametrize("motion", [False, True])
-def test_relabelled_goals_scored_without_the_lead_keep_their_rate(motion):
-    """``her_reward_lead=False``: a relabelled transition's reward is the env's reward of its pose with the rate read
-    as 0, while the goal the networks see still carries the block's rate; with the default the reward is led by that
-    rate. The draws, goals and observations are the same either way."""
+def _relabelled(her_lead, lead_s, motion):
+    """A buffer of four 40-step episodes of fast human-like goals, and one draw of 160 relabelled samples."""
     from efold_lib.train import TrainConfig, build_model, make_vec_env
 
-    samples, venvs = {}, []
-    for led in (True, False):
-        cfg = TrainConfig(
-            reward="sparse",
-            goal_rate=True,
-            reward_lead_s=0.12,
-            her_reward_lead=led,
-            her_goal_motion=motion,
-            human_goals=True,
-            human_max_speed=5.0,
-            episode_steps=40,
-            buffer_size=1000,
-            learning_starts=10_000,  # collect only: no gradient step
-            hidden=(16,),
-            compile=False,
-            seed=3,
-        )
-        venvs.append(make_vec_env(cfg))
-        model = build_model(cfg, venvs[-1])
-        model.learn(total_timesteps=160, reset_num_timesteps=False)  # four finished episodes
-        buf = model.replay_buffer
-        rows = np.arange(0, 160)
-        np.random.seed(0)
-        out = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
+    cfg = TrainConfig(
+        reward="sparse",
+        goal_rate=True,
+        reward_lead_s=lead_s,
+        her_lead=her_lead,
+        her_goal_motion=motion,
+        human_goals=True,
+        human_max_speed=5.0,
+        episode_steps=40,
+        buffer_size=1000,
+        learning_starts=10_000,  # collect only: no gradient step
+        hidden=(16,),
+        compile=False,
+        seed=3,
+    )
+    cfg.validate()
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=160, reset_num_timesteps=False)
+    buf = model.replay_buffer
+    rows = np.arange(0, 160)
+    np.random.seed(0)
+    out = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
+    return venv, buf, rows, out
+
+
+def _step_of(buf, row, goal):
+    """The later step of ``row``'s episode whose achieved goal is ``goal`` (HER's ``future`` draw), and the episode."""
+    achieved = buf.next_observations["achieved_goal"][:, 0]
+    start, length = int(buf.ep_start[row, 0]), int(buf.ep_length[row, 0])
+    steps = [j for j in range(row - start, length) if np.array_equal(achieved[start + j], goal)]
+    assert steps, "a relabelled goal is an achieved goal of a later step of the same episode"
+    return steps[0], start, length
+
+
+@pytest.mark.parametrize(
+    "her_lead, lead_s, motion",
+    [("pose", 0.12, False), ("pose", 0.12, True), ("path", 0.12, False), ("path", 0.06, False), ("path", 0.06, True)],
+)
+def test_relabelled_goals_are_scored_against_their_pose_or_the_blocks_later_path(her_lead, lead_s, motion):
+    """``her_lead="pose"``: a relabelled transition's reward is the env's reward of the goal's pose with its rate read
+    as 0; ``"path"``: of the pose the block reached ``lead_s`` after the goal's step (about z between the two steps
+    around it, the episode's last pose past its end). The default ``"rate"`` leads it by the rate it carries. The
+    draws, goals and observations are the same in every mode; the goals keep the block's rate."""
+    from efold_lib.rotations import quat_yaw, rotation_distance, wrap_angle
+
+    runs = {}
+    for mode in ("rate", her_lead):
+        venv, buf, rows, out = _relabelled(mode, lead_s, motion)
         goal = out.observations["desired_goal"].numpy()
         achieved = buf.next_observations["achieved_goal"][rows, 0]
-        unled = goal.copy()
-        unled[:, 7] = 0.0
-        env = venvs[-1].envs[0].unwrapped
-        want = env.compute_reward(achieved, goal if led else unled, None)
+        env = venv.envs[0].unwrapped
+        scored = goal.copy()
+        scored[:, 7] = 0.0
+        if mode == "path":
+            steps = lead_s / 0.04
+            every = buf.next_observations["achieved_goal"][:, 0]
+            for i, row in enumerate(rows):
+                j, start, length = _step_of(buf, row, goal[i])
+                lo = every[start + min(j + int(steps), length - 1), 3:7].astype(np.float64)
+                hi = every[start + min(j + int(steps) + 1, length - 1), 3:7].astype(np.float64)
+                frac = steps - int(steps)
+                yaw = quat_yaw(lo) + frac * wrap_angle(quat_yaw(hi) - quat_yaw(lo))
+                q = buf._path_pose(*(np.array([v]) for v in (start, length, j, 0)))[0]
+                assert abs(wrap_angle(quat_yaw(q) - yaw)) < 1e-9  # turned about z by the share of the next step
+                assert abs(rotation_distance(q, lo) - abs(frac * wrap_angle(quat_yaw(hi) - quat_yaw(lo)))) < 1e-6
+                scored[i, 3:7] = q
+        want = env.compute_reward(achieved, goal if mode == "rate" else scored, None)
         np.testing.assert_array_equal(out.rewards.numpy()[:, 0], want.astype(np.float32))
-        samples[led] = (goal, out.observations["observation"].numpy(), out.rewards.numpy()[:, 0])
-    np.testing.assert_array_equal(samples[True][0], samples[False][0])  # the same relabelled goals, rate included
-    np.testing.assert_array_equal(samples[True][1], samples[False][1])
-    assert np.abs(samples[True][0][:, 7]).max() > 1.0  # the block moved: relabelled goals carry its rate
-    assert (samples[True][2] != samples[False][2]).sum() >= 5  # and the lead changes some of their rewards
-    for v in venvs:
-        v.close()
+        runs[mode] = (goal, out.observations["observation"].numpy(), out.rewards.numpy()[:, 0])
+        venv.close()
+    np.testing.assert_array_equal(runs["rate"][0], runs[her_lead][0])  # the same relabelled goals, rate included
+    np.testing.assert_array_equal(runs["rate"][1], runs[her_lead][1])
+    assert np.abs(runs["rate"][0][:, 7]).max() > 1.0  # the block moved: relabelled goals carry its rate
+    assert (runs["rate"][2] != runs[her_lead][2]).sum() >= 3  # and the mode changes some of their rewards
 
 
-def test_her_reward_lead_off_needs_a_reward_lead():
+def test_her_lead_needs_a_reward_lead_and_reads_the_fields_first_name():
     from efold_lib.train import TrainConfig
+    from efold_lib.training.her import EfoldHerReplayBuffer
 
-    with pytest.raises(ValueError, match="needs reward_lead_s > 0"):
-        TrainConfig(goal_rate=True, her_reward_lead=False).validate()
-    with pytest.raises(ValueError, match="her_reward_lead must be True or False"):
-        TrainConfig(goal_rate=True, reward_lead_s=0.06, her_reward_lead="no").validate()
-    TrainConfig(goal_rate=True, reward_lead_s=0.06, her_reward_lead=False).validate()
-
+    for mode in ("pose", "path"):
+        with pytest.raises(ValueError, match="needs reward_lead_s > 0"):
+            TrainConfig(goal_rate=True, her_lead=mode).validate()
+        TrainConfig(goal_rate=True, reward_lead_s=0.06, her_lead=mode).validate()
+    with pytest.raises(ValueError, match="her_lead must be one of rate, pose, path"):
+        TrainConfig(goal_rate=True, reward_lead_s=0.06, her_lead="future").validate()
+    # the two runs made under the field's first name (a bool) read as what they did
+    old = TrainConfig(goal_rate=True, reward_lead_s=0.12).to_json()
+    del old["her_lead"]
+    assert TrainConfig.from_json(dict(old, her_reward_lead=False)).her_lead == "pose"
+    assert TrainConfig.from_json(old).her_lead == "rate"
+    # the buffer refuses a path lead of no length and nonsense modes itself, before it is built
+    with pytest.raises(ValueError, match="lead_steps"):
+        EfoldHerReplayBuffer(10, None, None, None, her_lead="path", lead_steps=0.0)
+    with pytest.raises(ValueError, match="lead_steps"):
+        EfoldHerReplayBuffer(10, None, None, None, her_lead="path", lead_steps=float("nan"))
+    with pytest.raises(ValueError, match="her_lead must be one of"):
+        EfoldHerReplayBuffer(10, None, None, None, her_lead="rates")

@@ -10,6 +10,7 @@ import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+from efold_lib.common import DT
 from efold_lib.env import EfoldBlockEnv, make_env
 from efold_lib.training.config import TrainConfig
 from efold_lib.training.extensions import (
@@ -98,7 +99,7 @@ def build_model(cfg: TrainConfig, venv: VecNormalize) -> Any:
             n_sampled_goal=cfg.her_k,
             goal_selection_strategy="future",
             # only where it is used, so the buffers of runs before the field are built exactly as they were
-            **({} if cfg.her_reward_lead else {"her_reward_lead": False}),
+            **({} if cfg.her_lead == "rate" else {"her_lead": cfg.her_lead, "lead_steps": cfg.reward_lead_s / DT}),
         ),
         policy_kwargs=dict(
             net_arch=list(cfg.hidden),

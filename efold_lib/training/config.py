@@ -19,6 +19,8 @@ TARGET_CLIPS: tuple[str, ...] = ("recipe", "reward_range")
 GOAL_STATS: tuple[str, ...] = ("her", "desired")
 COLLECTORS: tuple[str, ...] = ("inline", "process")
 """Where a run's rollouts run (:attr:`TrainConfig.collector`)."""
+HER_LEADS: tuple[str, ...] = ("rate", "pose", "path")
+"""How HER's relabelled goals share the reward's lead (:attr:`TrainConfig.her_lead`)."""
 REPLAY = "replay_buffer.npz"
 TOP = "top"
 PENDING = "pending"
@@ -156,13 +158,20 @@ class TrainConfig:
     ``reward_lead_s``; a relabelled goal is led by the block's own rate), so being where the goal is going pays and
     the rate becomes worth reading. The validation still scores the goal itself. 0.0 (every run before this field):
     the paper's reward. A resume with another value re-scores the restored buffer's stored rewards."""
-    her_reward_lead: bool = True
-    """With ``reward_lead_s > 0``: whether HER's relabelled goals are scored with the lead too. ``True`` (every run
-    before this field): a relabelled goal carries the block's own rate at the step it was reached, and the reward
-    asks the block to be ``reward_lead_s * rate`` past that pose. ``False``: relabelled goals are scored against the
-    pose itself (their rate read as 0 by the reward only; the networks still see the block's rate), so only the
-    real goals, the ones the goal source moves, pay for leading
-    (:class:`efold_lib.training.her.EfoldHerReplayBuffer`). Real transitions keep the env's led reward either way."""
+    her_lead: str = "rate"
+    """With ``reward_lead_s > 0``, how HER's relabelled goals are led by the reward
+    (:class:`efold_lib.training.her.EfoldHerReplayBuffer`); real transitions keep the env's led reward either way,
+    and the goal the networks see is SB3's relabelled goal (the block's pose and rate at a later step) in all three:
+
+    * ``"rate"`` (every run before this field): as a real goal, led ``reward_lead_s`` along the rate it carries,
+      the block's own rate at the step it was reached. On a held step that asks the block to be past the pose it
+      reached mid-swing, which pays for carrying speed through the goal.
+    * ``"pose"``: not led: scored against the pose itself (its rate read as 0 by the reward only), so only the real
+      goals, the ones the goal source moves, pay for leading.
+    * ``"path"``: led along the block's own later path: scored against the pose the block reached ``reward_lead_s``
+      after it (interpolated about z between control steps; the episode's last pose past its end). So the reward asks
+      for where the block really went next, which a moving goal's lead predicts and a stopping swing does not
+      overshoot."""
     init_from: str = ""
     """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
     ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
@@ -225,6 +234,8 @@ class TrainConfig:
         kw.setdefault("goal_stats", "desired")
         kw.setdefault("drop_fails", False)
         kw.setdefault("compile", False)  # runs before the compiled learner used the eager one
+        if d.get("her_reward_lead") is False:  # the field's first name (two runs of 2026-12-21): HER's goals not led
+            kw.setdefault("her_lead", "pose")
         if "hidden" in kw:
             kw["hidden"] = tuple(kw["hidden"])
         return cls(**kw)
@@ -237,8 +248,10 @@ class TrainConfig:
         if g != 1.0 and not self.goal_rate:
             raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
         check_reward_lead(self.reward_lead_s, self.goal_rate)
-        if self.her_reward_lead is False and not self.reward_lead_s:
-            raise ValueError("her_reward_lead = False scores HER's goals without a lead: it needs reward_lead_s > 0")
+        if self.her_lead not in HER_LEADS:
+            raise ValueError(f"her_lead must be one of {', '.join(HER_LEADS)}, got {self.her_lead!r}")
+        if self.her_lead != "rate" and not self.reward_lead_s:
+            raise ValueError(f"her_lead {self.her_lead!r} shares the reward lead with HER: it needs reward_lead_s > 0")
 
     def validate(self) -> None:
         if self.reward not in ("dense", "sparse"):
@@ -292,7 +305,7 @@ class TrainConfig:
         self._validate_rate_settings()
         if self.precision not in ("fp32", "bf16", "bf16critic"):
             raise ValueError(f"precision must be fp32, bf16 or bf16critic, got {self.precision!r}")
-        for name in ("compile", "async_validation", "goal_rate", "her_goal_motion", "her_reward_lead"):
+        for name in ("compile", "async_validation", "goal_rate", "her_goal_motion"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.init_from, str) or not re.fullmatch(f"{NAME_PATTERN}|", self.init_from):

@@ -324,12 +324,10 @@ class GoalMotionHerReplayBuffer(EfoldHerReplayBuffer):
         """A later step ``j`` of the same episode, uniformly from the current one to the last (inclusive, as SB3's
         ``future``): its achieved goal; the buffer row of step ``j + 1`` (or of the last step) is kept for the goal
         of the next state."""
-        start = self.ep_start[batch_indices, env_indices]
-        length = self.ep_length[batch_indices, env_indices]
-        here = (batch_indices - start) % self.buffer_size
-        j = np.random.randint(here, length)
+        start, length, j = self.future_steps(batch_indices, env_indices)
         self._next_goal_rows = (np.minimum(j + 1, length - 1) + start) % self.buffer_size
-        return self.remember_goals(self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices])
+        goals = self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
+        return self.remember_goals(goals, (start, length, j, env_indices))
 
     def _get_virtual_samples(
         self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
