@@ -408,40 +408,52 @@ def test_the_implied_lead_of_the_lead_predictor_is_its_lead_and_a_zero_rate_colu
 
 @pytest.mark.parametrize("motion", [False, True])
 def test_her_relabelled_goals_freeze_or_follow_the_blocks_own_path(motion):
-    from efold_lib.train import TrainConfig, build_model, make_vec_env
-
-    cfg = TrainConfig(
-        reward="sparse",
-        goal_rate=True,
-        her_goal_motion=motion,
-        episode_steps=30,
-        buffer_size=1000,
-        learning_starts=10_000,  # collect only: no gradient step
-        batch_size=16,
-        hidden=(16,),
-        compile=False,
-    )
-    venv = make_vec_env(cfg)
-    model = build_model(cfg, venv)
-    model.learn(total_timesteps=90, reset_num_timesteps=False)  # three finished episodes
-    buf = model.replay_buffer
-    rows = np.arange(0, 60)  # the first two episodes
-    np.random.seed(0)
-    samples = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
+    venv, buf, rows, samples = _relabelled(her_goal_motion=motion, episode_steps=30, episodes=3, rows=60, batch_size=16)
     goal, next_goal = (samples.observations["desired_goal"].numpy(), samples.next_observations["desired_goal"].numpy())
     achieved = buf.next_observations["achieved_goal"][:, 0]
     assert goal.shape == (60, 8)
     moved = 0
     for i, row in enumerate(rows):
-        start, length = int(buf.ep_start[row, 0]), int(buf.ep_length[row, 0])
-        steps = [j for j in range(row - start, length) if np.array_equal(achieved[start + j], goal[i])]
-        assert steps, "a relabelled goal is an achieved goal of a later step of the same episode"
-        j = steps[0]
+        j, start, length = _step_of(buf, row, goal[i])
         want = achieved[start + min(j + 1, length - 1)] if motion else goal[i]
         np.testing.assert_array_equal(next_goal[i], want)
         moved += not np.array_equal(next_goal[i], goal[i])
     assert (moved > 40) if motion else (moved == 0)
     venv.close()
+
+
+def _relabelled(episode_steps, episodes, rows, **over):
+    """A buffer of ``episodes`` finished ``episode_steps``-step episodes (collected only: no gradient step) and one
+    draw of relabelled samples for its first ``rows`` transitions, with raw goals (not normalised)."""
+    from efold_lib.train import TrainConfig, build_model, make_vec_env
+
+    cfg = TrainConfig(
+        reward="sparse",
+        goal_rate=True,
+        episode_steps=episode_steps,
+        buffer_size=1000,
+        learning_starts=10_000,
+        hidden=(16,),
+        compile=False,
+        **over,
+    )
+    cfg.validate()
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=episodes * episode_steps, reset_num_timesteps=False)
+    buf = model.replay_buffer
+    rows = np.arange(0, rows)
+    np.random.seed(0)
+    return venv, buf, rows, buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)
+
+
+def _step_of(buf, row, goal):
+    """The later step of ``row``'s episode whose achieved goal is ``goal`` (HER's ``future`` draw), and the episode."""
+    achieved = buf.next_observations["achieved_goal"][:, 0]
+    start, length = int(buf.ep_start[row, 0]), int(buf.ep_length[row, 0])
+    steps = [j for j in range(row - start, length) if np.array_equal(achieved[start + j], goal)]
+    assert steps, "a relabelled goal is an achieved goal of a later step of the same episode"
+    return steps[0], start, length
 
 
 def _effective_rate_column(model) -> np.ndarray:
@@ -560,45 +572,6 @@ def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent,
     assert var.boundaries() == soft.boundaries()
 
 
-def _relabelled(her_lead, lead_s, motion):
-    """A buffer of four 40-step episodes of fast human-like goals, and one draw of 160 relabelled samples."""
-    from efold_lib.train import TrainConfig, build_model, make_vec_env
-
-    cfg = TrainConfig(
-        reward="sparse",
-        goal_rate=True,
-        reward_lead_s=lead_s,
-        her_lead=her_lead,
-        her_goal_motion=motion,
-        human_goals=True,
-        human_max_speed=5.0,
-        episode_steps=40,
-        buffer_size=1000,
-        learning_starts=10_000,  # collect only: no gradient step
-        hidden=(16,),
-        compile=False,
-        seed=3,
-    )
-    cfg.validate()
-    venv = make_vec_env(cfg)
-    model = build_model(cfg, venv)
-    model.learn(total_timesteps=160, reset_num_timesteps=False)
-    buf = model.replay_buffer
-    rows = np.arange(0, 160)
-    np.random.seed(0)
-    out = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals, not normalised
-    return venv, buf, rows, out
-
-
-def _step_of(buf, row, goal):
-    """The later step of ``row``'s episode whose achieved goal is ``goal`` (HER's ``future`` draw), and the episode."""
-    achieved = buf.next_observations["achieved_goal"][:, 0]
-    start, length = int(buf.ep_start[row, 0]), int(buf.ep_length[row, 0])
-    steps = [j for j in range(row - start, length) if np.array_equal(achieved[start + j], goal)]
-    assert steps, "a relabelled goal is an achieved goal of a later step of the same episode"
-    return steps[0], start, length
-
-
 @pytest.mark.parametrize(
     "her_lead, lead_s, motion",
     [("pose", 0.12, False), ("pose", 0.12, True), ("path", 0.12, False), ("path", 0.06, False), ("path", 0.06, True)],
@@ -609,10 +582,21 @@ def test_relabelled_goals_are_scored_against_their_pose_or_the_blocks_later_path
     around it, the episode's last pose past its end). The default ``"rate"`` leads it by the rate it carries. The
     draws, goals and observations are the same in every mode; the goals keep the block's rate."""
     from efold_lib.rotations import quat_yaw, rotation_distance, wrap_angle
+    from efold_lib.training.her import FutureDraw
 
     runs = {}
     for mode in ("rate", her_lead):
-        venv, buf, rows, out = _relabelled(mode, lead_s, motion)
+        venv, buf, rows, out = _relabelled(
+            episode_steps=40,  # four episodes of fast human-like goals
+            episodes=4,
+            rows=160,
+            reward_lead_s=lead_s,
+            her_lead=mode,
+            her_goal_motion=motion,
+            human_goals=True,
+            human_max_speed=5.0,
+            seed=3,
+        )
         goal = out.observations["desired_goal"].numpy()
         achieved = buf.next_observations["achieved_goal"][rows, 0]
         env = venv.envs[0].unwrapped
@@ -627,7 +611,8 @@ def test_relabelled_goals_are_scored_against_their_pose_or_the_blocks_later_path
                 hi = every[start + min(j + int(steps) + 1, length - 1), 3:7].astype(np.float64)
                 frac = steps - int(steps)
                 yaw = quat_yaw(lo) + frac * wrap_angle(quat_yaw(hi) - quat_yaw(lo))
-                q = buf._path_pose(*(np.array([v]) for v in (start, length, j, 0)))[0]
+                draw = FutureDraw(goal[i : i + 1], *(np.array([v]) for v in (start, length, j, 0)))
+                q = buf._path_pose(draw)[0]
                 assert abs(wrap_angle(quat_yaw(q) - yaw)) < 1e-9  # turned about z by the share of the next step
                 assert abs(rotation_distance(q, lo) - abs(frac * wrap_angle(quat_yaw(hi) - quat_yaw(lo)))) < 1e-6
                 scored[i, 3:7] = q

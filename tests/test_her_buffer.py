@@ -89,3 +89,27 @@ def test_an_empty_buffer_refuses_to_sample_as_sb3_does():
     with pytest.raises(RuntimeError, match="end of the first episode"):
         model.replay_buffer.sample(8, env=venv)
     venv.close()
+
+
+def test_the_future_draw_is_sb3s_own_and_is_kept_for_the_relabelled_samples():
+    """``_sample_goals`` draws SB3's ``future`` goals by SB3's call on NumPy's generator, and keeps the draw (the
+    steps the goals were reached at) that the reward modes and the moving goals read."""
+    cfg = TrainConfig(**TINY)
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=400, progress_bar=False)
+    buf = model.replay_buffer
+    rows = buf.valid_indices()[:64]
+    env_idx = np.zeros_like(rows)
+    np.random.seed(5)
+    ref = HerReplayBuffer._sample_goals(buf, rows, env_idx)
+    after_ref = np.random.get_state()[1].copy()
+    np.random.seed(5)
+    ours = buf._sample_goals(rows, env_idx)
+    assert np.array_equal(ours, ref) and np.array_equal(np.random.get_state()[1], after_ref)
+    draw = buf.last_draw
+    assert np.array_equal(draw.goals, ours)
+    achieved = buf.next_observations["achieved_goal"][:, 0]
+    assert np.array_equal(achieved[(draw.start + draw.j) % buf.buffer_size], ours)
+    assert np.all(draw.j >= (rows - draw.start) % buf.buffer_size) and np.all(draw.j < draw.length)
+    venv.close()

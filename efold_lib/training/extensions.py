@@ -318,24 +318,13 @@ class GoalMotionHerReplayBuffer(EfoldHerReplayBuffer):
         super().__init__(*args, **kwargs)
         if self.goal_selection_strategy.name != "FUTURE":
             raise ValueError("GoalMotionHerReplayBuffer relabels with the 'future' strategy only")
-        self._next_goal_rows: np.ndarray | None = None
-
-    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
-        """A later step ``j`` of the same episode, uniformly from the current one to the last (inclusive, as SB3's
-        ``future``): its achieved goal; the buffer row of step ``j + 1`` (or of the last step) is kept for the goal
-        of the next state."""
-        start, length, j = self.future_steps(batch_indices, env_indices)
-        self._next_goal_rows = (np.minimum(j + 1, length - 1) + start) % self.buffer_size
-        goals = self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
-        return self.remember_goals(goals, (start, length, j, env_indices))
 
     def _get_virtual_samples(
         self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
     ) -> DictReplayBufferSamples:
         samples = super()._get_virtual_samples(batch_indices, env_indices, env)  # calls _sample_goals once
-        rows, self._next_goal_rows = self._next_goal_rows, None
-        assert rows is not None
-        goals = self.next_observations["achieved_goal"][rows, env_indices]
+        assert self.last_draw is not None
+        goals = self.next_observations["achieved_goal"][self.episode_rows(self.last_draw, 1), env_indices]
         if env is not None and env.norm_obs and "desired_goal" in env.norm_obs_keys:  # as VecNormalize does the key
             goals = env._normalize_obs(goals, env.obs_rms["desired_goal"]).astype(np.float32)
         samples.next_observations["desired_goal"] = self.to_torch(goals)  # type: ignore[index]

@@ -21,7 +21,7 @@ SB3's relabelled goal in all three, and the draws from NumPy's generator are SB3
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -31,6 +31,17 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from efold_lib.rotations import quat_yaw, turn_about_z, wrap_angle
 from efold_lib.training.config import HER_LEADS
+
+
+class FutureDraw(NamedTuple):
+    """One ``future`` relabelling draw: the raw goals, and for each the episode's start row and length, the step
+    ``j`` (in the episode) whose achieved goal it is, and the env index."""
+
+    goals: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    j: np.ndarray
+    env: np.ndarray
 
 
 class EfoldHerReplayBuffer(HerReplayBuffer):
@@ -46,9 +57,10 @@ class EfoldHerReplayBuffer(HerReplayBuffer):
             raise ValueError(f"lead_steps must be finite and >= 0 (> 0 for her_lead 'path'), got {lead_steps!r}")
         super().__init__(*args, **kwargs)
         self._valid: np.ndarray | None = None
+        if her_lead != "rate" and self.goal_selection_strategy.name != "FUTURE":
+            raise ValueError(f"her_lead {her_lead!r} relabels with the 'future' strategy only")
         self.her_lead, self.lead_steps = her_lead, float(lead_steps)
-        self._raw_goals: np.ndarray | None = None  # the last relabelled goals, raw, where they are re-scored
-        self._goal_steps: tuple[np.ndarray, ...] | None = None  # and where they were reached, for "path"
+        self.last_draw: FutureDraw | None = None  # the last _sample_goals draw (raw goals and where they came from)
 
     def mark_changed(self) -> None:
         """Forget the cached set of sampleable transitions (after writing the buffer's arrays by hand)."""
@@ -57,6 +69,7 @@ class EfoldHerReplayBuffer(HerReplayBuffer):
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
         state["_valid"] = None  # rebuilt at the first sample
+        state["last_draw"] = None  # one minibatch's scratch
         return state
 
     def add(self, *args: Any, **kwargs: Any) -> None:  # type: ignore[override]
@@ -97,55 +110,49 @@ class EfoldHerReplayBuffer(HerReplayBuffer):
             rewards=th.cat((real.rewards, virtual.rewards)),
         )
 
-    def future_steps(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> tuple[np.ndarray, ...]:
-        """SB3's ``future`` draw: for each transition a later step ``j`` of its episode, uniformly from its own to the
-        last (inclusive), with the episode's start row and length; the same call on NumPy's global generator."""
+    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """SB3's ``future`` goals, drawn by the same call on NumPy's generator, with the draw kept in
+        :attr:`last_draw` for :meth:`_get_virtual_samples` (and :class:`GoalMotionHerReplayBuffer`'s next goal)."""
+        if self.goal_selection_strategy.name != "FUTURE":
+            self.last_draw = None
+            return super()._sample_goals(batch_indices, env_indices)
         start = self.ep_start[batch_indices, env_indices]
         length = self.ep_length[batch_indices, env_indices]
-        here = (batch_indices - start) % self.buffer_size
-        return start, length, np.random.randint(here, length)
-
-    def remember_goals(self, goals: np.ndarray, steps: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
-        """Keep a minibatch's raw relabelled goals (and, for ``"path"``, the ``(start, length, j, env)`` they were
-        reached at) for :meth:`_get_virtual_samples`; every ``_sample_goals`` returns through it."""
-        if self.her_lead != "rate":
-            self._raw_goals, self._goal_steps = goals, steps
+        j = np.random.randint((batch_indices - start) % self.buffer_size, length)  # SB3's draw, step in the episode
+        goals = self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
+        self.last_draw = FutureDraw(goals, start, length, j, env_indices)
         return goals
 
-    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
-        if self.her_lead != "path":
-            return self.remember_goals(super()._sample_goals(batch_indices, env_indices))
-        start, length, j = self.future_steps(batch_indices, env_indices)
-        goals = self.next_observations["achieved_goal"][(j + start) % self.buffer_size, env_indices]
-        return self.remember_goals(goals, (start, length, j, env_indices))
+    def episode_rows(self, draw: FutureDraw, ahead: int) -> np.ndarray:
+        """The buffer rows ``ahead`` steps after each drawn goal's step, the episode's last one past its end."""
+        return (np.minimum(draw.j + ahead, draw.length - 1) + draw.start) % self.buffer_size
 
     def _get_virtual_samples(
         self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
     ) -> DictReplayBufferSamples:
-        samples = super()._get_virtual_samples(batch_indices, env_indices, env)
+        samples = super()._get_virtual_samples(batch_indices, env_indices, env)  # calls _sample_goals once
         if self.her_lead == "rate":
             return samples
-        goals, steps, self._raw_goals, self._goal_steps = self._raw_goals, self._goal_steps, None, None
-        assert goals is not None and self.env is not None
-        if goals.shape[-1] != 8:
+        draw = self.last_draw
+        assert draw is not None and self.env is not None
+        if draw.goals.shape[-1] != 8:
             raise ValueError(f"her_lead {self.her_lead!r} reads the goal's rate: desired goals need 8 entries")
-        scored = goals.copy()
+        scored = draw.goals.copy()
         scored[..., 7] = 0.0  # the env's lead is reward_lead_s * rate: a rate of 0 scores the quaternion given
         if self.her_lead == "path":
-            assert steps is not None
-            scored[..., 3:7] = self._path_pose(*steps)
+            scored[..., 3:7] = self._path_pose(draw)
         achieved = self.next_observations["achieved_goal"][batch_indices, env_indices]
         rewards = self.env.env_method("compute_reward", achieved, scored, None, indices=[0])[0]
         rewards = np.asarray(rewards, dtype=np.float32).reshape(-1, 1)
         return samples._replace(rewards=self.to_torch(self._normalize_reward(rewards, env)))  # as SB3 does
 
-    def _path_pose(self, start: np.ndarray, length: np.ndarray, j: np.ndarray, env: np.ndarray) -> np.ndarray:
-        """The block's orientation ``lead_steps`` control steps after step ``j`` of its episode, turned about z
+    def _path_pose(self, draw: FutureDraw) -> np.ndarray:
+        """The block's orientation ``lead_steps`` control steps after each drawn goal's step, turned about z
         between the two steps around it; the episode's last pose past its end."""
         whole = math.floor(self.lead_steps)
         frac = self.lead_steps - whole
         achieved = self.next_observations["achieved_goal"]
-        before = achieved[(np.minimum(j + whole, length - 1) + start) % self.buffer_size, env, 3:7].astype(np.float64)
-        after = achieved[(np.minimum(j + whole + 1, length - 1) + start) % self.buffer_size, env, 3:7]
+        before = achieved[self.episode_rows(draw, whole), draw.env, 3:7].astype(np.float64)
+        after = achieved[self.episode_rows(draw, whole + 1), draw.env, 3:7]
         turn = wrap_angle(quat_yaw(after.astype(np.float64)) - quat_yaw(before))
         return turn_about_z(before, frac * turn) if frac else before
