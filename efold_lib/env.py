@@ -79,6 +79,8 @@ reward then pays for being where the operator is going, which only a policy that
 relabelled goal's rate is the block's own, so HER's goals are led the same way. ``info["rotation_error"]`` and
 ``is_success`` still compare with the goal itself. The default 0 is the paper's reward.
 
+``reward_progress > 0`` (needs ``goal_rate``) adds a progress term to both rewards (:mod:`efold_lib.reward_progress`).
+
 With ``drop_fails=True`` a block whose achieved-goal z is below ``drop_height`` scores as the
 largest error, ``d = pi``, whatever the goal: ``-1`` (sparse) or ``-k pi`` (dense, no bonus). The
 rule reads the achieved goal alone (its position is within a few mm of the centre site that drop
@@ -119,6 +121,7 @@ from gymnasium.utils import EzPickle
 
 from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
 from efold_lib.common import MAX_LEAD, SUCCESS_THRESHOLDS, check_reward_lead, finite_or_none
+from efold_lib.reward_progress import PROGRESS_CAP, check_reward_progress, progress_term
 from efold_lib.rotations import _distance_scalar as _distance_scalar
 from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, turn_about_z, world_z_rate
 from efold_lib.rotations import quat_yaw as quat_yaw
@@ -183,6 +186,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             module docstring); default False, upstream's 7-entry goals.
         reward_lead_s: score the rewards against the goal led ``reward_lead_s`` seconds along its rate (see the
             module docstring), in ``[0, MAX_REWARD_LEAD_S]``; needs ``goal_rate``. Default 0: the goal itself.
+        reward_progress: per rad turned towards the goal outside the edge (:mod:`efold_lib.reward_progress`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -205,6 +209,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         sparse_threshold: float = SPARSE_THRESHOLD,
         goal_rate: bool = False,
         reward_lead_s: float = 0.0,
+        reward_progress: float = 0.0,
     ) -> None:
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
@@ -233,6 +238,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self.sparse_threshold = thr
         self.goal_rate = bool(goal_rate)
         self.reward_lead_s = check_reward_lead(reward_lead_s, self.goal_rate)
+        self.reward_progress = check_reward_progress(reward_progress, self.goal_rate)
         self._rate_given: float | None = None
         self._prev_goal_angle = 0.0
         self._goal_angle = 0.0
@@ -268,13 +274,16 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
             sparse_threshold,
             goal_rate,
             reward_lead_s,
+            reward_progress,
         )
         self._t = 0
         self._angle = 0.0
         self._yaw = 0.0
         self._goal_angle = 0.0
         self._next_initial_angle: float | None = None
-        self.reward_range = (-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0)
+        lo, hi = (-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0)
+        x = self.reward_progress * PROGRESS_CAP  # the progress term's largest share either way
+        self.reward_range = (lo - x, hi + x if reward == "dense" else hi)
 
     # ------------------------------------------------------------------ setup
     def _initialize_simulation(self) -> None:
@@ -340,16 +349,26 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         the desired goal's rate is read only with ``reward_lead_s``); see the module docstring."""
         ag, dg = np.asarray(achieved_goal), np.asarray(desired_goal)
         if ag.ndim == 1 and dg.ndim == 1:  # one goal: the same float math as env.step, bit for bit
-            d1 = _distance_scalar(ag[3:7].astype(np.float64), self._reward_goal_quat(dg))
-            return self._reward_of_distance(d1, float(ag[2]))
-        d = rotation_distance(ag[..., 3:7], self._reward_goal_quat(dg))
+            q1 = self._reward_goal_quat(dg)
+            d1 = _distance_scalar(ag[3:7].astype(np.float64), q1)
+            return self._reward_of_distance(d1, float(ag[2])) + self._progress(ag, q1, d1)
+        q = self._reward_goal_quat(dg)
+        d = rotation_distance(ag[..., 3:7], q)
         if self.drop_fails:  # heights compared in float64, as the one-goal path does (a float32 buffer rounds)
             d = np.where(np.asarray(ag[..., 2], dtype=np.float64) < self.drop_height, np.pi, d)
         if self.reward == "sparse":
             r = -(d >= self.sparse_threshold).astype(np.float64)
         else:
             r = -self.dense_scale * d + self.dense_bonus * (d < DENSE_THRESHOLD)
+        r = r + self._progress(ag, q, d) if self.reward_progress else r
         return r if r.ndim else float(r)
+
+    def _progress(self, achieved_goal: np.ndarray, goal_quat: np.ndarray, d: Any) -> Any:
+        """The progress term (:mod:`efold_lib.reward_progress`) at rotation distance(s) ``d``; 0 without it."""
+        if not self.reward_progress:
+            return 0.0
+        drop = self.drop_height if self.drop_fails else None
+        return progress_term(achieved_goal, goal_quat, d, self.success_threshold, drop, self.reward_progress)
 
     def _reward_goal_quat(self, desired_goal: np.ndarray) -> np.ndarray:
         """The orientation(s) the reward scores against: the goal's, or with ``reward_lead_s`` the goal led along
@@ -531,10 +550,12 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._yaw = yaw
         dropped = (not diverged) and self.block_height < self.drop_height
         dist = _distance_scalar(achieved[3:], step_goal[3:])
-        reward_dist = dist
+        reward_dist, reward_quat = dist, step_goal[3:]
         if self.reward_lead_s:  # the goal and rate the action ran with: the goal has not moved on yet
-            reward_dist = _distance_scalar(achieved[3:], self._reward_goal_quat(self._desired_goal()))
+            reward_quat = self._reward_goal_quat(self._desired_goal())
+            reward_dist = _distance_scalar(achieved[3:], reward_quat)
         reward = self._reward_of_distance(reward_dist, float(achieved[2]))
+        reward += self._progress(obs["achieved_goal"], reward_quat, reward_dist) if self.reward_progress else 0.0
         ends = diverged or (dropped and self.terminate_on_drop)
         if self._goal_source is not None and not ends:
             self._goal_from_source(self._t)
@@ -670,7 +691,7 @@ def make_env(
 
     ``kwargs`` go to :class:`EfoldBlockEnv` (``width``, ``height``, ``camera``, ``goal_source``,
     ``initial_angle``, ``dense_bonus``, ``dense_scale``, ``drop_height``, ``terminate_on_drop``, ``drop_fails``,
-    ``sparse_threshold``, ``goal_rate``, ``reward_lead_s``).
+    ``sparse_threshold``, ``goal_rate``, ``reward_lead_s``, ``reward_progress``).
     """
     return EfoldBlockEnv(reward=reward, max_steps=max_steps, render_mode=render_mode, **kwargs)
 

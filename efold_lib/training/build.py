@@ -57,13 +57,14 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
 
 def reward_kwargs(cfg: TrainConfig) -> dict[str, float]:
     """The environment's reward settings of ``cfg`` (``dense_scale``, ``dense_bonus``, ``drop_fails``,
-    ``sparse_threshold``, ``reward_lead_s``)."""
+    ``sparse_threshold``, ``reward_lead_s``, ``reward_progress``)."""
     return {
         "dense_scale": float(cfg.dense_scale),
         "dense_bonus": float(cfg.dense_bonus),
         "drop_fails": bool(cfg.drop_fails),
         "sparse_threshold": float(cfg.sparse_threshold),
         "reward_lead_s": float(cfg.reward_lead_s),
+        "reward_progress": float(cfg.reward_progress),
     }
 
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from efold_lib.common import NAME_PATTERN, check_reward_lead, finite_or_none
+from efold_lib.reward_progress import check_reward_progress
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -172,6 +173,12 @@ class TrainConfig:
       after it (interpolated about z between control steps; the episode's last pose past its end). So the reward asks
       for where the block really went next, which a moving goal's lead predicts and a stopping swing does not
       overshoot."""
+    reward_progress: float = 0.0
+    """With ``goal_rate``: add to every step's reward this much per rad the block turns towards the scored goal while
+    it is outside the success edge, charged the same for turning away (the env's ``reward_progress``,
+    :mod:`efold_lib.reward_progress`; at most 2 per rad, so every sparse reward stays at most 0). A potential-like
+    term: a large swing pays at every step instead of only at its end. 0.0 (every run before this field): none. A
+    resume with another value re-scores the restored buffer's stored rewards."""
     init_from: str = ""
     """Start a new run's networks, optimisers and input normaliser from the committed checkpoint of run
     ``data/checkpoints/<init_from>/`` instead of at random (``""``: from scratch). Used only when the run folder has
@@ -248,6 +255,7 @@ class TrainConfig:
         if g != 1.0 and not self.goal_rate:
             raise ValueError("goal_rate_gain scales the goal's rate input: it needs goal_rate")
         check_reward_lead(self.reward_lead_s, self.goal_rate)
+        check_reward_progress(self.reward_progress, self.goal_rate)
         if self.her_lead not in HER_LEADS:
             raise ValueError(f"her_lead must be one of {', '.join(HER_LEADS)}, got {self.her_lead!r}")
         if self.her_lead != "rate" and not self.reward_lead_s:
