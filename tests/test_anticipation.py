@@ -168,6 +168,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-softlead-realgoals",
         "efold-anticipate-lead-path",
         "efold-anticipate-softlead-path",
+        "efold-anticipate-softlead-progress",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -201,12 +202,13 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         0.12
         if recipe.startswith("efold-anticipate-lead")
         else 0.06
-        if recipe.endswith(("softlead", "penalty", "steps", "goals", "path"))
+        if recipe.endswith(("softlead", "penalty", "steps", "goals", "path", "progress"))
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
     mode = "pose" if recipe.endswith("realgoals") else "path" if recipe.endswith("path") else "rate"
     assert meta["config"]["her_lead"] == mode
+    assert meta["config"]["reward_progress"] == (1.0 if recipe.endswith("progress") else 0.0)
     bad = dict(ov, init_from="no-such-run")
     with pytest.raises(FileNotFoundError, match="no-such-run"):
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
@@ -562,6 +564,7 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
         ("efold-anticipate-lead", "efold-anticipate-lead-realgoals", {"her_lead": "pose"}),
         ("efold-anticipate-softlead", "efold-anticipate-softlead-path", {"her_lead": "path"}),
         ("efold-anticipate-lead", "efold-anticipate-lead-path", {"her_lead": "path"}),
+        ("efold-anticipate-softlead", "efold-anticipate-softlead-progress", {"reward_progress": 1.0}),
     ],
 )
 def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent, recipe, changed):
