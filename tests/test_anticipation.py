@@ -169,6 +169,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-lead-path",
         "efold-anticipate-softlead-path",
         "efold-anticipate-softlead-progress",
+        "efold-anticipate-softlead-realgoals-progress",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -206,7 +207,13 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
-    mode = "pose" if recipe.endswith("realgoals") else "path" if recipe.endswith("path") else "rate"
+    mode = (
+        "pose"
+        if recipe.endswith(("realgoals", "realgoals-progress"))
+        else "path"
+        if recipe.endswith("path")
+        else "rate"
+    )
     assert meta["config"]["her_lead"] == mode
     assert meta["config"]["reward_progress"] == (1.0 if recipe.endswith("progress") else 0.0)
     bad = dict(ov, init_from="no-such-run")
@@ -565,6 +572,11 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
         ("efold-anticipate-softlead", "efold-anticipate-softlead-path", {"her_lead": "path"}),
         ("efold-anticipate-lead", "efold-anticipate-lead-path", {"her_lead": "path"}),
         ("efold-anticipate-softlead", "efold-anticipate-softlead-progress", {"reward_progress": 1.0}),
+        (
+            "efold-anticipate-softlead-realgoals",
+            "efold-anticipate-softlead-realgoals-progress",
+            {"reward_progress": 1.0},
+        ),
     ],
 )
 def test_the_diagnostic_variants_differ_from_their_parent_in_one_setting(parent, recipe, changed):
