@@ -3,7 +3,8 @@
 With ``reward_progress = k > 0`` (:class:`efold_lib.env.EfoldBlockEnv`, ``TrainConfig.reward_progress``; it needs
 ``goal_rate``, whose achieved goal carries the block's angular velocity about world z) every step's reward gains
 
-    k * clip(sign(e) * omega * dt, -PROGRESS_CAP, +PROGRESS_CAP)     while d >= theta and the block is not dropped,
+    k * clip(sign(e) * omega * dt, -PROGRESS_CAP, +PROGRESS_CAP)     while d >= theta (and, with ``drop_fails``, the
+                                                                      block is not dropped),
 
 and 0 otherwise, where
 
