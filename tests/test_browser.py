@@ -357,9 +357,9 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
             f"HOLD events so far: {holds.group(1) if holds else '?'}"
         )
         # the safety layer HOLDs whenever a frame is over 0.12 s late, which a loaded or slow machine's fake camera
-        # often is (13 of 20 samples held in the full suite on a 2-core VM at 2 GHz): the test asks for the stream to drive the
-        # loop for at least a quarter of 40 samples over 4 s, not at one instant; the block's angle above shows it
-        # followed the marker
+        # often is (13 of 20 samples held in the full suite on a 2-core VM at 2 GHz): the test asks for the stream
+        # to drive the loop in at least a quarter of 40 samples over 4 s, not at one instant; the block's angle
+        # below shows that it followed the marker
         samples = [_status(page)]
         for _ in range(39):
             time.sleep(0.1)
