@@ -116,14 +116,20 @@ def check_name(value: Any, what: str) -> str:
     return value
 
 
+def check_rate_option(value: Any, name: str, upper: float, unit: str, needs: str, goal_rate: bool) -> float:
+    """``value`` as a reward option ``name`` that reads a goal's rate: a number in ``[0, upper]`` (``unit``), and
+    above 0 only with ``goal_rate`` (``needs`` says what it reads); else ``ValueError``."""
+    x = finite_or_none(value)
+    if x is None or not 0.0 <= x <= upper:
+        raise ValueError(f"{name} must be a number in [0, {upper:g}] {unit}, got {value!r}")
+    if x > 0 and not goal_rate:
+        raise ValueError(f"{name} {needs}: it needs goal_rate")
+    return float(x)
+
+
 def check_reward_lead(value: Any, goal_rate: bool) -> float:
     """``value`` as a reward lead (s, in ``[0, MAX_REWARD_LEAD_S]``; it needs the goal's rate); else ``ValueError``."""
-    lead = finite_or_none(value)
-    if lead is None or not 0.0 <= lead <= MAX_REWARD_LEAD_S:
-        raise ValueError(f"reward_lead_s must be a number in [0, {MAX_REWARD_LEAD_S:g}] s, got {value!r}")
-    if lead > 0 and not goal_rate:
-        raise ValueError("reward_lead_s leads the goal along its rate: it needs goal_rate")
-    return float(lead)
+    return check_rate_option(value, "reward_lead_s", MAX_REWARD_LEAD_S, "s", "leads the goal along its rate", goal_rate)
 
 
 # --------------------------------------------------------------------------- JSON and files

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.common import DT, finite_or_none
+from efold_lib.common import DT, check_rate_option
 from efold_lib.rotations import quat_yaw, wrap_angle
 
 PROGRESS_CAP: float = 0.5
@@ -42,12 +42,8 @@ MAX_REWARD_PROGRESS: float = 1.0 / PROGRESS_CAP
 def check_reward_progress(value: Any, goal_rate: bool) -> float:
     """``value`` as a progress weight (per rad, in ``[0, MAX_REWARD_PROGRESS]``; it reads the block's rate, so it needs
     ``goal_rate``); else ``ValueError``."""
-    k = finite_or_none(value)
-    if k is None or not 0.0 <= k <= MAX_REWARD_PROGRESS:
-        raise ValueError(f"reward_progress must be a number in [0, {MAX_REWARD_PROGRESS:g}] per rad, got {value!r}")
-    if k > 0 and not goal_rate:
-        raise ValueError("reward_progress reads the block's rate from the achieved goal: it needs goal_rate")
-    return float(k)
+    needs = "reads the block's rate from the achieved goal"
+    return check_rate_option(value, "reward_progress", MAX_REWARD_PROGRESS, "per rad", needs, goal_rate)
 
 
 def progress_term(

@@ -23,3 +23,27 @@ def tiny_recipe_settings() -> dict:
         hidden=(32, 32),
         compile=False,
     )
+
+
+def relabelled_samples(recipe: str, rows: int = 60):
+    """The training env of ``recipe`` (seed 1, 30-step episodes, no warm start) after three finished episodes and no
+    gradient step, and one HER draw for its first ``rows`` transitions with raw goals: ``(cfg, goal, achieved,
+    rewards, venv)``, the goals and next achieved goals in float64. Close ``venv`` when done."""
+    import numpy as np
+
+    from efold_lib import recipes
+    from efold_lib.training.build import build_model, make_vec_env
+
+    ov = dict(episode_steps=30, buffer_size=1000, learning_starts=10_000, batch_size=16, hidden=[16], compile=False)
+    cfg = recipes.config(recipes.load_recipe(recipe), 1, 1, ov)
+    cfg.init_from = ""
+    venv = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    model.learn(total_timesteps=90, reset_num_timesteps=False)
+    buf = model.replay_buffer
+    idx = np.arange(0, rows)
+    np.random.seed(0)
+    s = buf._get_virtual_samples(idx, np.zeros_like(idx), env=None)
+    goal = s.observations["desired_goal"].numpy().astype(np.float64)
+    achieved = buf.next_observations["achieved_goal"][idx, 0].astype(np.float64)
+    return cfg, goal, achieved, s.rewards.numpy().ravel(), venv

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from conftest import relabelled_samples
 
-from efold_lib import recipes
 from efold_lib.common import MAX_LEAD
 from efold_lib.env import make_env
 from efold_lib.rotations import rotation_distance, turn_about_z, z_quat
@@ -96,25 +96,12 @@ def test_the_reward_lead_is_checked():
 def test_her_leads_a_relabelled_goal_by_the_blocks_own_rate():
     """The recipe's training env scores HER's relabelled goals against the goal quaternion turned by
     ``tau * rate``, the rate being the block's own at the relabelled step, computed here independently."""
-    from efold_lib.training.build import build_model, make_vec_env
-
-    ov = dict(episode_steps=30, buffer_size=1000, learning_starts=10_000, batch_size=16, hidden=[16], compile=False)
-    cfg = recipes.config(recipes.load_recipe("efold-anticipate-lead"), 1, 1, ov)
-    cfg.init_from = ""
+    cfg, goal, ag, rewards, venv = relabelled_samples("efold-anticipate-lead")
     assert cfg.reward_lead_s == 0.12 and cfg.goal_rate
-    venv = make_vec_env(cfg)
-    model = build_model(cfg, venv)
-    model.learn(total_timesteps=90, reset_num_timesteps=False)  # three finished episodes, no gradient step
-    buf = model.replay_buffer
-    rows = np.arange(0, 60)
-    np.random.seed(0)
-    s = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals
-    goal = s.observations["desired_goal"].numpy().astype(np.float64)
-    ag = buf.next_observations["achieved_goal"][rows, 0].astype(np.float64)
     target = turn_about_z(goal[:, 3:7], np.clip(0.12 * goal[:, 7], -MAX_LEAD, MAX_LEAD))
     d = rotation_distance(ag[:, 3:7], target)
     want = np.where(ag[:, 2] < 0.075, -1.0, -(d >= cfg.sparse_threshold).astype(float))
-    np.testing.assert_array_equal(s.rewards.numpy().ravel(), want)
+    np.testing.assert_array_equal(rewards, want)
     unled = -(rotation_distance(ag[:, 3:7], goal[:, 3:7]) >= cfg.sparse_threshold).astype(float)
     assert np.abs(goal[:, 7]).max() > 0.5 and not np.array_equal(want, unled)
     venv.close()

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from conftest import relabelled_samples
 
-from efold_lib import recipes
 from efold_lib.common import MAX_LEAD
 from efold_lib.env import make_env
 from efold_lib.reward_progress import MAX_REWARD_PROGRESS, PROGRESS_CAP
@@ -100,27 +100,14 @@ def test_the_progress_weight_is_checked():
 def test_her_scores_a_relabelled_goal_with_the_progress_term():
     """The recipe's training env scores HER's relabelled goals with the led sparse reward plus the progress term
     towards the led goal, computed here independently from the raw buffer."""
-    from efold_lib.training.build import build_model, make_vec_env
-
-    ov = dict(episode_steps=30, buffer_size=1000, learning_starts=10_000, batch_size=16, hidden=[16], compile=False)
-    cfg = recipes.config(recipes.load_recipe("efold-anticipate-softlead-progress"), 1, 1, ov)
-    cfg.init_from = ""
+    cfg, goal, ag, rewards, venv = relabelled_samples("efold-anticipate-softlead-progress")
     assert cfg.reward_progress == 1.0 and cfg.reward_lead_s == 0.06 and cfg.goal_rate
-    venv = make_vec_env(cfg)
-    model = build_model(cfg, venv)
-    model.learn(total_timesteps=90, reset_num_timesteps=False)  # three finished episodes, no gradient step
-    buf = model.replay_buffer
-    rows = np.arange(0, 60)
-    np.random.seed(0)
-    s = buf._get_virtual_samples(rows, np.zeros_like(rows), env=None)  # raw goals
-    goal = s.observations["desired_goal"].numpy().astype(np.float64)
-    ag = buf.next_observations["achieved_goal"][rows, 0].astype(np.float64)
     target = turn_about_z(goal[:, 3:7], np.clip(0.06 * goal[:, 7], -MAX_LEAD, MAX_LEAD))
     d = rotation_distance(ag[:, 3:7], target)
     dropped = ag[:, 2] < 0.075
     sparse = np.where(dropped, -1.0, -(d >= cfg.sparse_threshold).astype(float))
     e = wrap_angle(quat_yaw(target) - quat_yaw(ag[:, 3:7]))
     term = np.where((d >= cfg.sparse_threshold) & ~dropped, np.clip(np.sign(e) * ag[:, 7] * 0.04, -0.5, 0.5), 0.0)
-    np.testing.assert_allclose(s.rewards.numpy().ravel(), sparse + term, atol=1e-6)  # float32 in the buffer
+    np.testing.assert_allclose(rewards, sparse + term, atol=1e-6)  # float32 in the buffer
     assert np.count_nonzero(np.abs(term) > 1e-3) >= 5  # the term is there on the relabelled goals
     venv.close()
