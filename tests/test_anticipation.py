@@ -170,6 +170,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
         "efold-anticipate-softlead-path",
         "efold-anticipate-softlead-progress",
         "efold-anticipate-softlead-realgoals-progress",
+        "efold-anticipate-softlead-long",
     ],
 )
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
@@ -203,7 +204,7 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         0.12
         if recipe.startswith("efold-anticipate-lead")
         else 0.06
-        if recipe.endswith(("softlead", "penalty", "steps", "goals", "path", "progress"))
+        if recipe.endswith(("softlead", "penalty", "steps", "goals", "path", "progress", "long"))
         else 0.0
     )
     assert meta["config"]["reward_lead_s"] == lead
@@ -572,6 +573,7 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
         ("efold-anticipate-softlead", "efold-anticipate-softlead-path", {"her_lead": "path"}),
         ("efold-anticipate-lead", "efold-anticipate-lead-path", {"her_lead": "path"}),
         ("efold-anticipate-softlead", "efold-anticipate-softlead-progress", {"reward_progress": 1.0}),
+        ("efold-anticipate-softlead", "efold-anticipate-softlead-long", {"episode_steps": 200, "episodes_per_cycle": 1}),
         (
             "efold-anticipate-softlead-realgoals",
             "efold-anticipate-softlead-realgoals-progress",
