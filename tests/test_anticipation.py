@@ -294,6 +294,31 @@ def test_lead_policy_and_delay():
     env.close()
 
 
+def test_the_self_tuning_lead_measures_the_hands_lag_per_trial_and_shortens_it():
+    """``best+autolead`` on a Table II sinusoid: the lead is the lag estimated online (the safety layer's estimator),
+    it starts again in every trial, so a trial run twice gives the same record, and it shortens the block's lag."""
+    from efold_lib.evaluation.anticipation import AutoLeadPolicy, delay_steps, policy_from_spec
+    from efold_lib.evaluation.rollouts import rollout
+    from efold_lib.evaluation.trials import resolve_policy
+    from efold_lib.goals import Sinusoid
+
+    auto = policy_from_spec("best+autolead")
+    assert isinstance(auto, AutoLeadPolicy) and auto.name == "best+autolead" and auto.lead_s == 0.0
+    plain = rollout(resolve_policy("best"), Sinusoid(1.0, 0.05), 400, seed=3)
+    first = rollout(auto, Sinusoid(1.0, 0.05), 400, seed=3)
+    estimate = auto.lag.lag_s
+    assert 0.04 < estimate < 0.4 and auto.lag.updates >= 8  # a first window after 100 steps, then one a second
+    again = rollout(auto, Sinusoid(1.0, 0.05), 400, seed=3)
+    assert np.array_equal(first.angle, again.angle) and auto.lag.lag_s == estimate
+    # the first 100 steps are the plain policy's (no estimate yet), then the lead takes over
+    assert np.array_equal(first.actions[:100], plain.actions[:100])
+    late = slice(200, 400)
+    lag_plain, lag_auto = (delay_steps(r.angle[late], r.goal[late]) for r in (plain, first))
+    assert lag_plain > 1.0 and abs(lag_auto) < lag_plain - 1.0
+    with pytest.raises(ValueError, match="one observation at a time"):
+        auto.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 8)), "observation": np.zeros((2, 61))})
+
+
 def test_the_motion_suite_goals():
     from efold_lib.goal_moves import MOTIONS, Chirp, Triangle, motion
 

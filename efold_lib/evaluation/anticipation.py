@@ -12,7 +12,8 @@ and checks the targets of an anticipating policy against the reference policies 
 
 A policy is given by name or path, or as ``NAME+leadS``: policy ``NAME`` behind the lead predictor
 (:class:`LeadPolicy`) with a lead of ``S`` seconds, the teleoperation safety layer's command prediction applied to
-the goal the policy sees.
+the goal the policy sees; or as ``NAME+autolead``: the same predictor with the lead the safety layer's
+``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from efold_lib.evaluation.speed import block_speed
 from efold_lib.evaluation.trials import resolve_policy
 from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.metrics import saturation_pct, wrap_angle
+from efold_lib.teleop.lag import LagEstimator
 
 ANTICIPATE_SEED: int = 70_000
 """First seed of the motion suite's trials (apart from the tables' and the speed test's)."""
@@ -54,21 +56,61 @@ class LeadPolicy:
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}"
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
+        return self.policy.act({**obs, "desired_goal": self._shown(obs)})
+
+    def _shown(self, obs: dict[str, Any]) -> np.ndarray:
+        """The 7-entry goal the policy is shown: the real one turned by the lead along its rate."""
         goal = np.asarray(obs["desired_goal"], dtype=np.float64)
         if goal.shape[-1] != 8:
-            raise ValueError("LeadPolicy reads the goal's rate: make the env with goal_rate=True")
+            raise ValueError(f"{type(self).__name__} reads the goal's rate: make the env with goal_rate=True")
         lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
         shown = goal[..., :7].copy()
         shown[..., 3:7] = z_quat(quat_yaw(goal[..., 3:7]) + lead)
+        return shown
+
+
+class AutoLeadPolicy(LeadPolicy):
+    """:class:`LeadPolicy` whose lead tunes itself, as the teleoperation layer's ``SafetyConfig.auto_lead`` does.
+
+    Every step it records the goal it shows and the block's angle (``achieved_goal``) in a
+    :class:`~efold_lib.teleop.lag.LagEstimator` with the safety layer's settings (4 s window, an update every second,
+    half way to each measurement, 0 to 0.4 s), and leads the goal by the current estimate: the hand's lag behind its
+    own input. The estimate starts at ``initial_s`` in every episode (:meth:`start_episode`, which the rollouts call
+    after each ``env.reset``), so trials stay independent. One observation at a time (the estimate is a per-episode state).
+    """
+
+    def __init__(
+        self, policy: Any, initial_s: float = 0.0, max_lead: float = MAX_LEAD, name: str | None = None
+    ) -> None:
+        super().__init__(policy, initial_s, max_lead, name=name)
+        self.lag = LagEstimator(initial_s=initial_s)
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead"
+
+    def start_episode(self) -> None:
+        """A new episode: forget the history and start again from ``initial_s``."""
+        self.lag.reset()
+        self.lead_s = self.lag.lag_s
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
+        if achieved.ndim != 1:
+            raise ValueError("AutoLeadPolicy acts on one observation at a time (its lag estimate is per episode)")
+        self.lead_s = self.lag.lag_s
+        shown = self._shown(obs)
+        self.lag.update(float(quat_yaw(shown[3:7])), float(quat_yaw(achieved[3:7])))
         return self.policy.act({**obs, "desired_goal": shown})
 
 
 def policy_from_spec(spec: Any) -> Any:
-    """A policy object from a name, a path, an object, or ``NAME+leadS`` (:class:`LeadPolicy`)."""
+    """A policy object from a name, a path, an object, ``NAME+leadS`` (:class:`LeadPolicy`) or ``NAME+autolead``
+    (:class:`AutoLeadPolicy`)."""
     if isinstance(spec, str):
         m = re.fullmatch(r"(.+)\+lead([0-9.]+)", spec)
         if m:
             return LeadPolicy(m.group(1), float(m.group(2)), name=spec)
+        m = re.fullmatch(r"(.+)\+autolead", spec)
+        if m:
+            return AutoLeadPolicy(m.group(1), name=spec)
     return resolve_policy(spec)
 
 

@@ -77,6 +77,13 @@ def _act(policy: Any, obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.asarray(policy.act(obs), dtype=np.float64)
 
 
+def _start_episode(policy: Any) -> None:
+    """Tell a policy with a per-episode state (``start_episode()``, e.g. a self-tuning lead) that an episode began."""
+    start = getattr(policy, "start_episode", None)
+    if callable(start):
+        start()
+
+
 def sequential_validation(
     policy: Any,
     n_trials: int = 50,
@@ -95,6 +102,7 @@ def sequential_validation(
         for i in range(n_trials):
             goals = validation_goals(np.random.default_rng(seed + i), n_goals=n_goals, hold_steps=hold_steps)
             obs, _ = env.reset(seed=seed + i, options={"goal_source": goals})
+            _start_episode(policy)
             for t in range(1, n_goals * hold_steps + 1):
                 obs, _, terminated, _, info = env.step(_act(policy, obs))
                 steps += 1
@@ -136,6 +144,7 @@ def standard_episodes(
     try:
         for i in range(n_episodes):
             obs, _ = env.reset(seed=seed + i)
+            _start_episode(policy)
             info: dict[str, Any] = {}
             for _ in range(max_steps):
                 obs, _, terminated, truncated, info = env.step(_act(policy, obs))
@@ -217,6 +226,7 @@ def rollout(
     try:
         obs, info = env.reset(seed=seed, options={"goal_source": goal_source, "initial_angle": initial_angle})
         reset_angle = float(info["angle"])
+        _start_episode(policy)
         for t in range(steps):
             action = _act(policy, obs)
             obs, r, terminated, _, info = env.step(action)
