@@ -285,7 +285,8 @@ def test_lead_policy_and_delay():
     env.reset(seed=0)
     obs = env.set_goal(1.0, rate=2.0)
     lead.act(obs)
-    assert seen[-1].shape == (7,) and float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 + 0.4)
+    assert seen[-1].shape == (8,) and float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 + 0.4)
+    assert seen[-1][7] == pytest.approx(2.0)  # the rate is passed on, for a policy with the rate input
     lead.act(env.set_goal(1.0, rate=-10.0))
     assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 - 0.5)  # capped at max_lead
     with pytest.raises(ValueError, match="goal_rate=True"):

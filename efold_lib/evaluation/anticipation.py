@@ -44,7 +44,7 @@ class LeadPolicy:
 
     It reads the goal's rate from the eighth goal entry (an env made with ``goal_rate=True``: the causal backward
     difference of the goal, or a gyro's rate), turns the goal quaternion by ``clip(lead_s * rate, +-max_lead)`` and
-    passes the 7 pose entries on. This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``)
+    passes the goal on with its rate (a policy without the rate input reads the first 7 entries). This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``)
     with a one-step slope, a hand-tuned lead per policy; stateless, so trials cannot leak into each other.
     """
 
@@ -59,12 +59,12 @@ class LeadPolicy:
         return self.policy.act({**obs, "desired_goal": self._shown(obs)})
 
     def _shown(self, obs: dict[str, Any]) -> np.ndarray:
-        """The 7-entry goal the policy is shown: the real one turned by the lead along its rate."""
+        """The goal the policy is shown: the real one turned by the lead along its rate, the rate kept."""
         goal = np.asarray(obs["desired_goal"], dtype=np.float64)
         if goal.shape[-1] != 8:
             raise ValueError(f"{type(self).__name__} reads the goal's rate: make the env with goal_rate=True")
         lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
-        shown = goal[..., :7].copy()
+        shown = goal.copy()  # the rate entry stays: a policy with the rate input reads it, one without reads 7 entries
         shown[..., 3:7] = z_quat(quat_yaw(goal[..., 3:7]) + lead)
         return shown
 
