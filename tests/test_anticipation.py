@@ -289,6 +289,15 @@ def test_lead_policy_and_delay():
     assert seen[-1][7] == pytest.approx(2.0)  # the rate is passed on, for a policy with the rate input
     lead.act(env.set_goal(1.0, rate=-10.0))
     assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(1.0 - 0.5)  # capped at max_lead
+    # a goal past +-pi: the env writes it with w < 0; the shown goal keeps that hemisphere (a network reads q and -q
+    # as different inputs), exactly the goal itself at zero rate
+    far = env.set_goal(3.6, rate=0.0)
+    assert far["desired_goal"][3] < 0
+    lead.act(far)
+    np.testing.assert_allclose(seen[-1][3:7], far["desired_goal"][3:7], atol=1e-12)
+    lead.act(env.set_goal(3.6, rate=1.0))
+    assert float(np.dot(seen[-1][3:7], far["desired_goal"][3:7])) > 0.97  # turned 0.2 rad, same hemisphere
+    assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(3.8 - 2 * math.pi)
     with pytest.raises(ValueError, match="goal_rate=True"):
         lead.act(make_env("sparse").reset(seed=0)[0])
     assert policy_from_spec("best+lead0.24").name == "best+lead0.24"

@@ -65,7 +65,11 @@ class LeadPolicy:
             raise ValueError(f"{type(self).__name__} reads the goal's rate: make the env with goal_rate=True")
         lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
         shown = goal.copy()  # the rate entry stays: a policy with the rate input reads it, one without reads 7 entries
-        shown[..., 3:7] = z_quat(quat_yaw(goal[..., 3:7]) + lead)
+        turned = z_quat(quat_yaw(goal[..., 3:7]) + lead)
+        # the goal's own hemisphere: the env writes a goal past +-pi with w < 0, and a network reads q and -q as
+        # different inputs, so the turned quaternion keeps the sign of the one it replaces
+        same = np.sum(turned * goal[..., 3:7], axis=-1, keepdims=True) >= 0
+        shown[..., 3:7] = np.where(same, turned, -turned)
         return shown
 
 
