@@ -12,8 +12,8 @@ module                                            what
 :mod:`efold_lib.evaluation.selection`             :func:`rank_policies`, :func:`screen_policies`
 :mod:`efold_lib.evaluation.reporting`             result JSONs and the markdown tables
 :mod:`efold_lib.evaluation.speed`                 :func:`block_speed`: how fast a policy turns the block
-:mod:`efold_lib.evaluation.anticipation`          the anticipation comparison: :class:`LeadPolicy`, the motion
-                                                  suite, :func:`delay_steps`
+:mod:`efold_lib.evaluation.anticipation`          the anticipation comparison: :class:`LeadPolicy`,
+                                                  :class:`AutoLeadPolicy`, the motion suite, :func:`delay_steps`
 :mod:`efold_lib.evaluation.cli`                   ``python -m efold_lib evaluate | track | tables``
 ================================================  ===========================================================
 
@@ -25,6 +25,7 @@ from __future__ import annotations
 from efold_lib.common import SCREEN_SEED, SELECTION_SEED, SUCCESS_THRESHOLDS, json_safe, machine_info, write_json
 from efold_lib.evaluation.anticipation import (
     ANTICIPATE_SEED,
+    AutoLeadPolicy,
     LeadPolicy,
     delay_steps,
     motion_suite,
@@ -97,6 +98,7 @@ _screen_failures = screen_failures
 
 __all__ = [
     "ANTICIPATE_SEED",
+    "AutoLeadPolicy",
     "LeadPolicy",
     "compare_anticipation",
     "delay_steps",

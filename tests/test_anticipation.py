@@ -326,7 +326,7 @@ def test_the_self_tuning_lead_measures_the_hands_lag_per_trial_and_shortens_it()
     lag_plain, lag_auto = (delay_steps(r.angle[late], r.goal[late]) for r in (plain, first))
     assert lag_plain > 1.0 and abs(lag_auto) < lag_plain - 1.0
     with pytest.raises(ValueError, match="one observation at a time"):
-        auto.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 8)), "observation": np.zeros((2, 61))})
+        auto.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 8))})
 
 
 def test_the_motion_suite_goals():
@@ -608,7 +608,11 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
         ("efold-anticipate-softlead", "efold-anticipate-softlead-path", {"her_lead": "path"}),
         ("efold-anticipate-lead", "efold-anticipate-lead-path", {"her_lead": "path"}),
         ("efold-anticipate-softlead", "efold-anticipate-softlead-progress", {"reward_progress": 1.0}),
-        ("efold-anticipate-softlead", "efold-anticipate-softlead-long", {"episode_steps": 200, "episodes_per_cycle": 1}),
+        (
+            "efold-anticipate-softlead",
+            "efold-anticipate-softlead-long",
+            {"episode_steps": 200, "episodes_per_cycle": 1},
+        ),
         (
             "efold-anticipate-softlead-realgoals",
             "efold-anticipate-softlead-realgoals-progress",

@@ -44,8 +44,9 @@ class LeadPolicy:
 
     It reads the goal's rate from the eighth goal entry (an env made with ``goal_rate=True``: the causal backward
     difference of the goal, or a gyro's rate), turns the goal quaternion by ``clip(lead_s * rate, +-max_lead)`` and
-    passes the goal on with its rate (a policy without the rate input reads the first 7 entries). This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``)
-    with a one-step slope, a hand-tuned lead per policy; stateless, so trials cannot leak into each other.
+    passes the goal on with its rate (a policy without the rate input reads the first 7 entries), the quaternion in
+    the goal's own hemisphere. This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``) with a
+    one-step slope, a hand-tuned lead per policy; stateless, so trials cannot leak into each other.
     """
 
     def __init__(self, policy: Any, lead_s: float, max_lead: float = MAX_LEAD, name: str | None = None) -> None:
@@ -80,7 +81,7 @@ class AutoLeadPolicy(LeadPolicy):
     :class:`~efold_lib.teleop.lag.LagEstimator` with the safety layer's settings (4 s window, an update every second,
     half way to each measurement, 0 to 0.4 s), and leads the goal by the current estimate: the hand's lag behind its
     own input. The estimate starts at ``initial_s`` in every episode (:meth:`start_episode`, which the rollouts call
-    after each ``env.reset``), so trials stay independent. One observation at a time (the estimate is a per-episode state).
+    after each ``env.reset``), so trials stay independent. One observation at a time (the estimate is per episode).
     """
 
     def __init__(
