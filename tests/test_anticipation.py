@@ -329,6 +329,27 @@ def test_the_self_tuning_lead_measures_the_hands_lag_per_trial_and_shortens_it()
         auto.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 8))})
 
 
+def test_every_rollout_protocol_starts_a_policys_episode():
+    """A policy with a per-episode state hears of every reset: one ``start_episode()`` per trial or episode."""
+    from efold_lib.evaluation.rollouts import rollout, sequential_validation, standard_episodes
+    from efold_lib.goals import Sinusoid
+
+    class Counting:
+        starts = 0
+
+        def start_episode(self):
+            self.starts += 1
+
+        def act(self, obs):
+            return np.zeros(20)
+
+    pol = Counting()
+    sequential_validation(pol, n_trials=2, n_goals=1, hold_steps=3)
+    standard_episodes(pol, n_episodes=3, max_steps=3)
+    rollout(pol, Sinusoid(0.5, 0.1), 3)
+    assert pol.starts == 2 + 3 + 1
+
+
 def test_the_motion_suite_goals():
     from efold_lib.goal_moves import MOTIONS, Chirp, Triangle, motion
 
