@@ -53,8 +53,13 @@ class LeadPolicy:
         if not (math.isfinite(lead_s) and lead_s >= 0 and math.isfinite(max_lead) and max_lead >= 0):
             raise ValueError(f"lead_s and max_lead must be finite and >= 0, got {lead_s!r}, {max_lead!r}")
         self.policy = resolve_policy(policy)
-        self.lead_s, self.max_lead = float(lead_s), float(max_lead)
+        self._lead_s, self.max_lead = float(lead_s), float(max_lead)
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}"
+
+    @property
+    def lead_s(self) -> float:
+        """The lead (s) along the goal's rate."""
+        return self._lead_s
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         return self.policy.act({**obs, "desired_goal": self._shown(obs)})
@@ -91,16 +96,19 @@ class AutoLeadPolicy(LeadPolicy):
         self.lag = LagEstimator(initial_s=initial_s)
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead"
 
+    @property
+    def lead_s(self) -> float:
+        """The lead (s): the estimator's current lag."""
+        return self.lag.lag_s
+
     def start_episode(self) -> None:
         """A new episode: forget the history and start again from ``initial_s``."""
         self.lag.reset()
-        self.lead_s = self.lag.lag_s
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
         if achieved.ndim != 1:
             raise ValueError("AutoLeadPolicy acts on one observation at a time (its lag estimate is per episode)")
-        self.lead_s = self.lag.lag_s
         shown = self._shown(obs)
         self.lag.update(float(quat_yaw(shown[3:7])), float(quat_yaw(achieved[3:7])))
         return self.policy.act({**obs, "desired_goal": shown})
