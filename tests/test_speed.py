@@ -137,3 +137,26 @@ def test_the_censored_window_averages_a_runs_kept_epochs_in_the_span():
     assert censored_settling_window(screen, "r", 2, 8) == {"mean": 65.0, "epochs": [2, 8]}
     with pytest.raises(ValueError, match="no kept epoch"):
         censored_settling_window(screen, "r", 12, 16)
+
+
+def test_the_implied_lead_window_averages_a_runs_kept_epochs_in_the_span():
+    from efold_lib.training.diagnostics import implied_lead_window
+
+    def row(label, lead):
+        return {"policy": label, "lead": {"median_s": lead}}
+
+    result = {
+        "rows": [
+            row("anticipate", 0.5),
+            row("r epoch 2", 0.01),
+            row("r epoch 8", 0.06),
+            row("r epoch 10", 0.10),
+            row("r epoch 10 (checkpoint)", 9.0),  # the last checkpoint's row: not a kept epoch
+            row("r2 epoch 8", 1.0),  # another run
+        ]
+    }
+    got = implied_lead_window(result, "r", 8, 24)
+    assert got["epochs"] == [8, 10] and got["mean"] == pytest.approx(0.08)
+    assert implied_lead_window(result, "r", 2, 2) == {"mean": 0.01, "epochs": [2]}
+    with pytest.raises(ValueError, match="no kept epoch"):
+        implied_lead_window(result, "r", 12, 16)

@@ -134,19 +134,27 @@ def censored_settling(screen: dict[str, Any], label: str) -> float:
     return float(np.mean(vals))
 
 
+def kept_epoch_labels(labels: Any, run: str, first: int, last: int) -> dict[int, str]:
+    """``epoch -> label`` for the labels ``"<run> epoch N"`` (``--kept`` folders) with ``first <= N <= last``, in
+    epoch order; raises ``ValueError`` when there is none (a label with a suffix, such as ``"(checkpoint)"``, is not
+    a kept epoch)."""
+    epochs = {
+        int(label.rsplit(" epoch ", 1)[1]): label
+        for label in labels
+        if label.startswith(f"{run} epoch ") and label.rsplit(" epoch ", 1)[1].isdigit()
+    }
+    span = {e: epochs[e] for e in sorted(epochs) if first <= e <= last}
+    if not span:
+        raise ValueError(f"no kept epoch of {run} in {first}-{last} in this screen")
+    return span
+
+
 def censored_settling_window(screen: dict[str, Any], run: str, first: int, last: int) -> dict[str, Any]:
     """:func:`censored_settling` averaged over the kept epochs ``first..last`` (both included) of ``run`` in a
     :func:`large_step_screen` of ``--kept`` folders (labels ``"<run> epoch N"``): the mean, and the epochs it spans.
     The number the large-step A/Bs of ``docs/anticipation.md`` compare."""
-    epochs = {
-        int(label.rsplit(" epoch ", 1)[1]): label
-        for label in screen["policies"]
-        if label.startswith(f"{run} epoch ") and label.rsplit(" epoch ", 1)[1].isdigit()
-    }
-    span = sorted(e for e in epochs if first <= e <= last)
-    if not span:
-        raise ValueError(f"no kept epoch of {run} in {first}-{last} in this screen")
-    return {"mean": float(np.mean([censored_settling(screen, epochs[e]) for e in span])), "epochs": span}
+    span = kept_epoch_labels(screen["policies"], run, first, last)
+    return {"mean": float(np.mean([censored_settling(screen, label) for label in span.values()])), "epochs": list(span)}
 
 
 def large_step_markdown(screen: dict[str, Any]) -> str:

@@ -176,6 +176,17 @@ def rate_input_rows(policies: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def implied_lead_window(result: dict[str, Any], run: str, first: int, last: int) -> dict[str, Any]:
+    """The median implied lead (s) of ``rate-input``'s rows (``rate_input.json``) averaged over the kept epochs
+    ``first..last`` of ``run`` (labels ``"<run> epoch N"``): the mean, and the epochs it spans. The lead the
+    anticipation A/Bs of ``docs/anticipation.md`` compare."""
+    from efold_lib.evaluation.speed import kept_epoch_labels
+
+    rows = {r["policy"]: r for r in result["rows"] if "lead" in r}
+    span = kept_epoch_labels(rows, run, first, last)
+    return {"mean": float(np.mean([rows[label]["lead"]["median_s"] for label in span.values()])), "epochs": list(span)}
+
+
 def kept_epochs(top_dir: Any) -> dict[str, Any]:
     """``epoch N -> policy folder`` for every kept epoch of a run's ``top/`` folder, in epoch order."""
     from pathlib import Path
