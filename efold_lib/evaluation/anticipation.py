@@ -26,13 +26,14 @@ from typing import Any
 import numpy as np
 
 from efold_lib.common import DT, MAX_LEAD, finite_or_none
-from efold_lib.env import quat_yaw, z_quat
+from efold_lib.env import quat_yaw
 from efold_lib.evaluation.protocols import sinusoid_protocol, step_protocol
 from efold_lib.evaluation.rollouts import rollout
 from efold_lib.evaluation.speed import block_speed
 from efold_lib.evaluation.trials import resolve_policy
 from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.metrics import saturation_pct, wrap_angle
+from efold_lib.rotations import turn_about_z
 from efold_lib.teleop.lag import LagEstimator
 
 ANTICIPATE_SEED: int = 70_000
@@ -71,11 +72,9 @@ class LeadPolicy:
             raise ValueError(f"{type(self).__name__} reads the goal's rate: make the env with goal_rate=True")
         lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
         shown = goal.copy()  # the rate entry stays: a policy with the rate input reads it, one without reads 7 entries
-        turned = z_quat(quat_yaw(goal[..., 3:7]) + lead)
-        # the goal's own hemisphere: the env writes a goal past +-pi with w < 0, and a network reads q and -q as
-        # different inputs, so the turned quaternion keeps the sign of the one it replaces
-        same = np.sum(turned * goal[..., 3:7], axis=-1, keepdims=True) >= 0
-        shown[..., 3:7] = np.where(same, turned, -turned)
+        # turned, not rebuilt from its yaw: the env writes a goal past +-pi with w < 0, a network reads q and -q as
+        # different inputs, and turning the quaternion itself keeps its hemisphere
+        shown[..., 3:7] = turn_about_z(goal[..., 3:7], lead)
         return shown
 
 
