@@ -222,6 +222,32 @@ def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys
         train_recipe(recipe, 2, bad, runs_root=tmp_path / "runs2", progress=False, checkpoints=tmp_path)
 
 
+def test_best_long_starts_from_bests_lineage_with_its_seven_goal_entries(tmp_path, capsys):
+    """``efold-best-long`` fine-tunes best's lineage as it is: no rate input to widen, no reward lead."""
+    from efold_lib.staged import train_recipe
+
+    ov = dict(
+        epochs=1,
+        cycles_per_epoch=1,
+        episodes_per_cycle=1,
+        episode_steps=40,
+        learning_starts=20,
+        buffer_size=2000,
+        gradient_steps_per_cycle=2,
+        val_trials=1,
+        val_standard_episodes=1,
+        eval_every=1,
+        keep_top=1,
+        compile=False,
+    )
+    res = train_recipe("efold-best-long", 1, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path)
+    assert res.epochs == 1 and "(widened: nothing)" in capsys.readouterr().out
+    assert load_policy_dir(res.run_dir / "policy").goal_dim == 7
+    cfg = json.loads((res.run_dir / "policy" / "policy.json").read_text())["metadata"]["config"]
+    assert cfg["goal_rate"] is False and cfg["reward_lead_s"] == 0.0 and cfg["episode_steps"] == 40
+    assert cfg["init_from"] == "ddpg-sparse-seed1-mixed-goals0.5-her-gstats-dropfail-thr0.05-lr1e-04-al21.5"
+
+
 def test_the_safety_layer_sends_the_goals_rate():
     from efold_lib.teleop.safety import SafetyLayer
 
@@ -634,6 +660,7 @@ def test_softlead_differs_from_lead_only_in_its_lead_and_its_later_learning_rate
             "efold-anticipate-softlead-long",
             {"episode_steps": 200, "episodes_per_cycle": 1},
         ),
+        ("efold-anticipate-softlead-long", "efold-best-long", {"goal_rate": False, "reward_lead_s": 0.0}),
         (
             "efold-anticipate-softlead-realgoals",
             "efold-anticipate-softlead-realgoals-progress",
