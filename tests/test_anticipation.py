@@ -355,6 +355,63 @@ def test_the_self_tuning_lead_measures_the_hands_lag_per_trial_and_shortens_it()
         auto.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 8))})
 
 
+def test_the_leash_holds_the_goal_shown_near_the_block_on_the_side_the_goal_went():
+    """``+leashR``: the safety layer's goal leash (one function, :func:`~efold_lib.teleop.safety.leash_target`) on the
+    goal a policy is shown, after the lead, both angles unwrapped over the episode."""
+    from efold_lib.evaluation.anticipation import AutoLeadPolicy, LeadPolicy, policy_from_spec
+    from efold_lib.teleop.safety import leash_target
+
+    assert leash_target(0.4, 0.0, 1.5) == (0.4, False)
+    assert leash_target(3.0, 0.2, 1.5) == (pytest.approx(1.7), True)
+    assert leash_target(-3.0, 0.2, 1.5) == (pytest.approx(-1.3), True)
+    assert leash_target(9.0, 0.0, 0.0) == (9.0, False)  # 0: off
+
+    seen = []
+    inner = type("Inner", (), {"act": lambda self, obs: seen.append(obs["desired_goal"]) or np.zeros(20)})()
+    pol = LeadPolicy(inner, 0.0, leash=1.5)
+    env = make_env("sparse", goal_rate=True)
+    obs, _ = env.reset(seed=0, options={"initial_angle": 0.0})
+    pol.start_episode()
+    b = float(quat_yaw(obs["achieved_goal"][3:7]))
+    near = env.set_goal(b + 0.5, rate=1.0)
+    pol.act(near)
+    np.testing.assert_array_equal(seen[-1], near["desired_goal"])  # within the leash: the goal itself
+    pol.act(env.set_goal(b + 3.0, rate=75.0))  # a 3 rad step
+    assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(b + 1.5)
+    assert seen[-1][7] == pytest.approx(1.0 / DT)  # the goal shown moved 1 rad in one step: its own rate
+    pol.act(env.set_goal(b + 3.6, rate=0.0))  # on past +pi: the goal is read unwrapped, the leash stays on its side
+    assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(b + 1.5) and seen[-1][7] == pytest.approx(0.0)
+    assert pol.leashed_steps == 2
+    pol.start_episode()
+    assert pol.leashed_steps == 0
+    with pytest.raises(ValueError, match="one observation at a time"):
+        pol.act({"desired_goal": np.zeros((2, 8)), "achieved_goal": np.zeros((2, 7))})
+    env.close()
+
+    auto = policy_from_spec("best+autolead+leash1.5")
+    assert isinstance(auto, AutoLeadPolicy) and auto.leash == 1.5 and auto.name == "best+autolead+leash1.5"
+    only = policy_from_spec("best+leash1.5")
+    assert type(only) is LeadPolicy and only.lead_s == 0.0 and only.leash == 1.5
+    led = policy_from_spec("best+lead0.2+leash1")
+    assert led.lead_s == 0.2 and led.leash == 1.0
+    with pytest.raises(ValueError, match="leash"):
+        policy_from_spec("best+leash0")
+
+
+def test_the_leash_acts_on_a_large_step_and_leaves_a_small_sinusoid_alone():
+    from efold_lib.evaluation.anticipation import policy_from_spec
+    from efold_lib.evaluation.rollouts import rollout
+    from efold_lib.evaluation.trials import resolve_policy
+    from efold_lib.goals import Sinusoid, Step
+
+    plain, leashed = resolve_policy("best"), policy_from_spec("best+leash1.5")
+    a, b = (rollout(p, Sinusoid(0.5, 0.1), 100, seed=3) for p in (plain, leashed))
+    assert np.array_equal(a.actions, b.actions) and leashed.leashed_steps == 0
+    a, b = (rollout(p, Step(10, 3.0), 40, seed=4) for p in (plain, leashed))
+    assert np.array_equal(a.actions[:10], b.actions[:10])  # before the step: the same policy
+    assert 1 <= leashed.leashed_steps < 30 and not np.array_equal(a.actions[10:], b.actions[10:])
+
+
 def test_every_rollout_protocol_starts_a_policys_episode():
     """A policy with a per-episode state hears of every reset: one ``start_episode()`` per trial or episode."""
     from efold_lib.evaluation.rollouts import rollout, sequential_validation, standard_episodes

@@ -14,6 +14,9 @@ A policy is given by name or path, or as ``NAME+leadS``: policy ``NAME`` behind 
 (:class:`LeadPolicy`) with a lead of ``S`` seconds, the teleoperation safety layer's command prediction applied to
 the goal the policy sees; or as ``NAME+autolead``: the same predictor with the lead the safety layer's
 ``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
+Either, or ``NAME`` alone, may end in ``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead,
+so the goal shown stays within ``R`` rad of the block on the side the goal went (``best+leash1.5``,
+``best+autolead+leash1.5``).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.metrics import saturation_pct, wrap_angle
 from efold_lib.rotations import turn_about_z
 from efold_lib.teleop.lag import LagEstimator
+from efold_lib.teleop.safety import leash_target
 
 ANTICIPATE_SEED: int = 70_000
 """First seed of the motion suite's trials (apart from the tables' and the speed test's)."""
@@ -47,15 +51,33 @@ class LeadPolicy:
     difference of the goal, or a gyro's rate), turns the goal quaternion by ``clip(lead_s * rate, +-max_lead)`` and
     passes the goal on with its rate (a policy without the rate input reads the first 7 entries), the quaternion in
     the goal's own hemisphere. This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``) with a
-    one-step slope, a hand-tuned lead per policy; stateless, so trials cannot leak into each other.
+    one-step slope, a hand-tuned lead per policy; stateless without a leash, so trials cannot leak into each other.
+
+    ``leash > 0`` adds the safety layer's goal leash (``SafetyConfig.leash``) after the lead: the led goal is held to
+    at most ``leash`` rad from the block's angle (``achieved_goal``), on the side the goal went. Both angles are
+    unwrapped over the episode (:meth:`start_episode`, which the rollouts call after each reset), and while it acts
+    the rate passed on is the shown goal's own motion, as the safety layer sends. One observation at a time then.
     """
 
-    def __init__(self, policy: Any, lead_s: float, max_lead: float = MAX_LEAD, name: str | None = None) -> None:
-        if not (math.isfinite(lead_s) and lead_s >= 0 and math.isfinite(max_lead) and max_lead >= 0):
-            raise ValueError(f"lead_s and max_lead must be finite and >= 0, got {lead_s!r}, {max_lead!r}")
+    def __init__(
+        self, policy: Any, lead_s: float, max_lead: float = MAX_LEAD, name: str | None = None, leash: float = 0.0
+    ) -> None:
+        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash)):
+            raise ValueError(
+                f"lead_s, max_lead and leash must be finite and >= 0, got {lead_s!r}, {max_lead!r}, {leash!r}"
+            )
         self.policy = resolve_policy(policy)
-        self._lead_s, self.max_lead = float(lead_s), float(max_lead)
-        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}"
+        self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
+        suffix = f"+leash{leash:g}" if leash > 0 else ""
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
+        LeadPolicy.start_episode(self)
+
+    def start_episode(self) -> None:
+        """A new episode: the leash's unwrapped angles start again."""
+        self._goal_u: float | None = None
+        self._block_u: float | None = None
+        self._sent_u: float | None = None
+        self.leashed_steps = 0  # steps of this episode in which the leash held the goal back
 
     @property
     def lead_s(self) -> float:
@@ -75,7 +97,25 @@ class LeadPolicy:
         # turned, not rebuilt from its yaw: the env writes a goal past +-pi with w < 0, a network reads q and -q as
         # different inputs, and turning the quaternion itself keeps its hemisphere
         shown[..., 3:7] = turn_about_z(goal[..., 3:7], lead)
+        if self.leash > 0:
+            self._leash(obs, goal, shown, lead)
         return shown
+
+    def _leash(self, obs: dict[str, Any], goal: np.ndarray, shown: np.ndarray, lead: Any) -> None:
+        """Hold the led goal ``shown`` (in place) within the leash of the block, both unwrapped over the episode."""
+        achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
+        if goal.ndim != 1 or achieved.ndim != 1:
+            raise ValueError(f"{type(self).__name__} with a leash acts on one observation at a time")
+        g, b = float(quat_yaw(goal[3:7])), float(quat_yaw(achieved[3:7]))
+        self._goal_u = g if self._goal_u is None else self._goal_u + float(wrap_angle(g - self._goal_u))
+        self._block_u = b if self._block_u is None else self._block_u + float(wrap_angle(b - self._block_u))
+        target = self._goal_u + float(lead)
+        sent, leashed = leash_target(target, self._block_u, self.leash)
+        if leashed:
+            shown[3:7] = turn_about_z(shown[3:7], sent - target)
+            shown[7] = 0.0 if self._sent_u is None else (sent - self._sent_u) / DT
+            self.leashed_steps += 1
+        self._sent_u = sent
 
 
 class AutoLeadPolicy(LeadPolicy):
@@ -89,11 +129,17 @@ class AutoLeadPolicy(LeadPolicy):
     """
 
     def __init__(
-        self, policy: Any, initial_s: float = 0.0, max_lead: float = MAX_LEAD, name: str | None = None
+        self,
+        policy: Any,
+        initial_s: float = 0.0,
+        max_lead: float = MAX_LEAD,
+        name: str | None = None,
+        leash: float = 0.0,
     ) -> None:
-        super().__init__(policy, initial_s, max_lead, name=name)
         self.lag = LagEstimator(initial_s=initial_s)
-        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead"
+        super().__init__(policy, initial_s, max_lead, name=name, leash=leash)
+        suffix = f"+leash{leash:g}" if leash > 0 else ""
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{suffix}"
 
     @property
     def lead_s(self) -> float:
@@ -102,6 +148,7 @@ class AutoLeadPolicy(LeadPolicy):
 
     def start_episode(self) -> None:
         """A new episode: forget the history and start again from ``initial_s``."""
+        super().start_episode()
         self.lag.reset()
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
@@ -115,14 +162,22 @@ class AutoLeadPolicy(LeadPolicy):
 
 def policy_from_spec(spec: Any) -> Any:
     """A policy object from a name, a path, an object, ``NAME+leadS`` (:class:`LeadPolicy`) or ``NAME+autolead``
-    (:class:`AutoLeadPolicy`)."""
+    (:class:`AutoLeadPolicy`), any of them with ``+leashR`` at the end (the goal leash, after the lead)."""
     if isinstance(spec, str):
-        m = re.fullmatch(r"(.+)\+lead([0-9.]+)", spec)
+        base, leash = spec, 0.0
+        m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", spec)
         if m:
-            return LeadPolicy(m.group(1), float(m.group(2)), name=spec)
-        m = re.fullmatch(r"(.+)\+autolead", spec)
+            base, leash = m.group(1), float(m.group(2))
+            if leash <= 0:
+                raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
+        m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
         if m:
-            return AutoLeadPolicy(m.group(1), name=spec)
+            return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash)
+        m = re.fullmatch(r"(.+)\+autolead", base)
+        if m:
+            return AutoLeadPolicy(m.group(1), name=spec, leash=leash)
+        if leash > 0:
+            return LeadPolicy(base, 0.0, name=spec, leash=leash)
     return resolve_policy(spec)
 
 

@@ -344,10 +344,9 @@ class SafetyLayer:
         leashed = False
         if cfg.leash > 0:
             here, _ = validate_command(block_angle, math.inf)
-            if here is not None and abs(target - here) > cfg.leash:
-                target = here + math.copysign(cfg.leash, target - here)
-                leashed = True
-                self.leashed_steps += 1
+            if here is not None:
+                target, leashed = leash_target(target, here, cfg.leash)
+                self.leashed_steps += leashed
         delta = target - self.goal
         limited = abs(delta) > cfg.max_step
         if limited:
@@ -416,6 +415,14 @@ class SafetyLayer:
             "hold": self.hold,
             "estopped": self.estopped,
         }
+
+
+def leash_target(target: float, here: float, leash: float) -> tuple[float, bool]:
+    """The goal leash: ``target`` held to at most ``leash`` rad from the block's angle ``here`` (both unwrapped, rad),
+    on the target's side of the block; and whether it acted. ``leash <= 0`` is off."""
+    if leash > 0 and abs(target - here) > leash:
+        return here + math.copysign(leash, target - here), True
+    return target, False
 
 
 def _wrap(x: float) -> float:
