@@ -152,7 +152,7 @@ def kept_epoch_labels(labels: Any, run: str, first: int, last: int) -> dict[int,
 def censored_settling_window(screen: dict[str, Any], run: str, first: int, last: int) -> dict[str, Any]:
     """:func:`censored_settling` averaged over the kept epochs ``first..last`` (both included) of ``run`` in a
     :func:`large_step_screen` of ``--kept`` folders (labels ``"<run> epoch N"``): the mean, and the epochs it spans.
-    The number the large-step A/Bs of ``docs/anticipation.md`` compare."""
+    The number the large-step A/Bs of ``docs/experiments.md`` compare."""
     span = kept_epoch_labels(screen["policies"], run, first, last)
     return {"mean": float(np.mean([censored_settling(screen, label) for label in span.values()])), "epochs": list(span)}
 

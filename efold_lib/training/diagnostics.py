@@ -179,7 +179,7 @@ def rate_input_rows(policies: dict[str, Any]) -> list[dict[str, Any]]:
 def implied_lead_window(result: dict[str, Any], run: str, first: int, last: int) -> dict[str, Any]:
     """The median implied lead (s) of ``rate-input``'s rows (``rate_input.json``) averaged over the kept epochs
     ``first..last`` of ``run`` (labels ``"<run> epoch N"``): the mean, and the epochs it spans. The lead the
-    anticipation A/Bs of ``docs/anticipation.md`` compare."""
+    anticipation A/Bs of ``docs/experiments.md`` compare."""
     from efold_lib.evaluation.speed import kept_epoch_labels
 
     rows = {r["policy"]: r for r in result["rows"] if "lead" in r}
