@@ -73,10 +73,25 @@ def test_the_large_steps_command_refuses_bad_input_with_one_line(capsys):
         [],
         ["--kept", "/no/such/run/top"],
         ["--policies", "best", "--step-rate", "gyro"],
+        ["--policies", "best+leash0"],
+        ["--policies", "no-such-policy+autolead"],
     ):
         assert main(["large-steps", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:")
+
+
+def test_the_large_steps_command_takes_the_comparisons_policy_specs(tmp_path):
+    """``large-steps --policies best+leash1.5``: the same wrappers as ``anticipation``, on the same trials."""
+    import json
+
+    from efold_lib.cli import main
+
+    out = tmp_path / "steps.json"
+    assert main(["large-steps", "--policies", "best", "best+leash1.5", "--trials", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["policies"]
+    plain, leashed = (res[k]["3"]["rows"][0] for k in ("best", "best+leash1.5"))
+    assert plain["seed"] == leashed["seed"] == 60000 and plain != leashed  # the leash acts on a 3 rad step
 
 
 def test_a_step_with_a_given_rate_reaches_the_goal_rate_input_and_nothing_else():

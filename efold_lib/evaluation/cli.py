@@ -202,15 +202,25 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_anticipation(args: argparse.Namespace) -> int:
-    from efold_lib.common import atomic_write, write_json
-    from efold_lib.evaluation.anticipation import compare, policy_from_spec, report_markdown, targets
+def _policy_specs(specs: list[str]) -> dict[str, object]:
+    """The comparison's policy specs (``NAME``, ``NAME+leadS``, ``NAME+autolead``, ``...+leashR``) as policy objects,
+    label -> policy; a spec that does not load is a :class:`CliError` with its first line."""
+    from efold_lib.evaluation.anticipation import policy_from_spec
 
-    for spec in args.policies:
+    out: dict[str, object] = {}
+    for spec in specs:
         try:
-            policy_from_spec(spec)
+            out[spec] = policy_from_spec(spec)
         except (ValueError, OSError, TypeError) as exc:
             raise CliError(f"policy {spec!r}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    return out
+
+
+def _cmd_anticipation(args: argparse.Namespace) -> int:
+    from efold_lib.common import atomic_write, write_json
+    from efold_lib.evaluation.anticipation import compare, report_markdown, targets
+
+    _policy_specs(args.policies)
     if args.candidate not in args.policies:
         raise CliError(f"--candidate {args.candidate!r} must be one of --policies")
     for ref in ("efold-authors", "best"):
@@ -287,9 +297,7 @@ def _cmd_large_steps(args: argparse.Namespace) -> int:
     from efold_lib.evaluation.speed import large_step_markdown, large_step_screen
 
     trials = int_arg(args.trials, "--trials", 1)
-    for spec in args.policies or []:
-        load_policy_arg(spec)
-    specs: dict[str, object] = {p: p for p in args.policies or []} | _kept_specs(args.kept)
+    specs: dict[str, object] = _policy_specs(args.policies or []) | _kept_specs(args.kept)
     if not specs:
         raise CliError("give --policies and/or --kept")
     data = large_step_screen(specs, trials=trials, step_rate=args.step_rate)
@@ -459,7 +467,13 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         "large-steps",
         help="2 and 3 rad steps (the anticipation comparison's seeds): settling and turn speed per policy -> JSON",
     )
-    s.add_argument("--policies", nargs="+", action="extend", default=None, help="policy names or paths")
+    s.add_argument(
+        "--policies",
+        nargs="+",
+        action="extend",
+        default=None,
+        help="policy names or paths, or the comparison's specs (NAME+leadS, NAME+autolead, ...+leashR)",
+    )
     _kept_arg(s)
     s.add_argument("--trials", default="10", help="trials per amplitude (default 10, seeds 60000...)")
     s.add_argument(
