@@ -65,6 +65,8 @@ def test_ship_selected_screens_the_snapshot_ranks_the_shortlist_and_ships_rank_1
     assert meta["epoch"] == pick_epoch and meta["run"] == "tiny-sparse-seed0" and meta["name"] == "tiny-pick"
     assert meta["selection"]["rule"] == RULE and meta["selection"]["pick"] == sel.pick
     assert meta["command"] == "python -m efold_lib train --recipe tiny-sparse --seed 0"
+    src = f"top/epoch_{pick_epoch:04d}" if source.exists() else "checkpoint.pt"
+    assert meta["checkpoint"].startswith(f"data/checkpoints/tiny-sparse-seed0/{src} (the policy exported at epoch")
     assert meta["ship_command"] == (
         "python -m efold_lib ship-selected --run tiny-sparse-seed0 --name tiny-pick --reference none "
         "--trials 2 --sinusoid-trials 1 --step-trials 2"

@@ -197,6 +197,11 @@ def ship_selected(
     meta = dict((pick.metadata or {}).get("metadata") or {})
     meta["selection"] = sel.to_json()
     meta["name"] = name
+    src = f"top/epoch_{sel.pick_epoch:04d}" if "top" in Path(sel.pick).parts else "checkpoint.pt"
+    meta["checkpoint"] = (
+        f"data/checkpoints/{run}/{src} (the policy exported at epoch {sel.pick_epoch}); the run resumes from "
+        f"data/checkpoints/{run}/checkpoint.pt, its last epoch"
+    )
     ref = "none" if reference is None else reference
     meta["ship_command"] = f"python -m efold_lib ship-selected --run {run} --name {name} --reference {ref}"
     for flag, v in (("--trials", trials), ("--sinusoid-trials", sinusoid_trials), ("--step-trials", step_trials)):
