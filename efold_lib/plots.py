@@ -71,6 +71,8 @@ PALETTE: dict[str, str] = {"block": "#1f77b4", "goal": "#ff7f0e", "operator": "#
 POLICY_COLOURS: dict[str, str] = {
     "best": "#1f77b4",
     "best+lead0.24": "#2ca02c",
+    "best+autolead": "#17becf",
+    "best+leash1.5": "#bcbd22",
     "anticipate": "#d62728",
     "anticipate-lead": "#9467bd",
     "efold-authors": "#8c564b",
