@@ -173,6 +173,17 @@ def test_a_recipe_runs_through_its_stages_and_resumes_from_data(tmp_path, capsys
     assert "starts at epoch 1" not in capsys.readouterr().out  # going on with its own run: no note
 
 
+def test_a_recipe_trained_twice_with_one_seed_gives_the_same_weights(tmp_path, tiny_recipe_settings):
+    """The sidecar's one command regenerates a policy: the same recipe and seed on the same machine give the same
+    weights byte for byte, and another seed does not."""
+    ov = dict(tiny_recipe_settings, epochs=2)
+    files = {}
+    for tag, seed in (("a", 5), ("b", 5), ("c", 6)):
+        res = train_recipe("paper-sparse", seed, ov, runs_root=tmp_path / tag, progress=False, checkpoints=tmp_path)
+        files[tag] = (res.run_dir / "policy" / "policy.safetensors").read_bytes()
+    assert files["a"] == files["b"] and files["a"] != files["c"]
+
+
 def test_a_sidecar_names_its_recipe_commit_checkpoint_and_command():
     from efold_lib.training.loop import regenerate_command, sidecar_meta
 
