@@ -37,6 +37,7 @@ from efold_lib.evaluation.trials import resolve_policy
 from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.metrics import saturation_pct, wrap_angle
 from efold_lib.rotations import turn_about_z
+from efold_lib.sensors.base import Unwrapper
 from efold_lib.teleop.lag import LagEstimator
 from efold_lib.teleop.safety import leash_target
 
@@ -70,14 +71,16 @@ class LeadPolicy:
         self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
         suffix = f"+leash{leash:g}" if leash > 0 else ""
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
-        LeadPolicy.start_episode(self)
+        self._goal_u, self._block_u = Unwrapper(), Unwrapper()  # the leash's goal and block angles, unwrapped
+        self._sent_u: float | None = None  # the last goal shown (unwrapped rad), for its rate while leashed
+        self.leashed_steps = 0  # steps of this episode in which the leash held the goal back
 
     def start_episode(self) -> None:
         """A new episode: the leash's unwrapped angles start again."""
-        self._goal_u: float | None = None
-        self._block_u: float | None = None
-        self._sent_u: float | None = None
-        self.leashed_steps = 0  # steps of this episode in which the leash held the goal back
+        self._goal_u.reset()
+        self._block_u.reset()
+        self._sent_u = None
+        self.leashed_steps = 0
 
     @property
     def lead_s(self) -> float:
@@ -106,11 +109,8 @@ class LeadPolicy:
         achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
         if goal.ndim != 1 or achieved.ndim != 1:
             raise ValueError(f"{type(self).__name__} with a leash acts on one observation at a time")
-        g, b = float(quat_yaw(goal[3:7])), float(quat_yaw(achieved[3:7]))
-        self._goal_u = g if self._goal_u is None else self._goal_u + float(wrap_angle(g - self._goal_u))
-        self._block_u = b if self._block_u is None else self._block_u + float(wrap_angle(b - self._block_u))
-        target = self._goal_u + float(lead)
-        sent, leashed = leash_target(target, self._block_u, self.leash)
+        target = self._goal_u(float(quat_yaw(goal[3:7]))) + float(lead)
+        sent, leashed = leash_target(target, self._block_u(float(quat_yaw(achieved[3:7]))), self.leash)
         if leashed:
             shown[3:7] = turn_about_z(shown[3:7], sent - target)
             shown[7] = 0.0 if self._sent_u is None else (sent - self._sent_u) / DT
