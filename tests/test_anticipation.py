@@ -154,6 +154,23 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
     env.close()
 
 
+WARM_START_EPOCH = dict(
+    epochs=1,
+    cycles_per_epoch=1,
+    episodes_per_cycle=2,
+    episode_steps=20,
+    learning_starts=20,
+    buffer_size=2000,
+    gradient_steps_per_cycle=2,
+    val_trials=1,
+    val_standard_episodes=1,
+    eval_every=1,
+    keep_top=1,
+    compile=False,
+)
+"""Overrides for one tiny epoch of a fine-tune from best's run: its warm start, one validation, one kept epoch."""
+
+
 @pytest.mark.parametrize(
     "recipe",
     [
@@ -176,20 +193,7 @@ def test_the_warm_start_acts_as_its_parent_until_the_rate_weights_learn():
 def test_an_anticipate_run_starts_from_its_parent_and_validates(tmp_path, capsys, recipe):
     from efold_lib.staged import train_recipe
 
-    ov = dict(
-        epochs=1,
-        cycles_per_epoch=1,
-        episodes_per_cycle=2,
-        episode_steps=20,
-        learning_starts=20,
-        buffer_size=2000,
-        gradient_steps_per_cycle=2,
-        val_trials=1,
-        val_standard_episodes=1,
-        eval_every=1,
-        keep_top=1,
-        compile=False,
-    )
+    ov = dict(WARM_START_EPOCH)
     res = train_recipe(recipe, 1, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path)
     assert res.epochs == 1
     assert "widened: actor.mu.0.weight" in capsys.readouterr().out
@@ -226,20 +230,7 @@ def test_best_long_starts_from_bests_lineage_with_its_seven_goal_entries(tmp_pat
     """``efold-best-long`` fine-tunes best's lineage as it is: no rate input to widen, no reward lead."""
     from efold_lib.staged import train_recipe
 
-    ov = dict(
-        epochs=1,
-        cycles_per_epoch=1,
-        episodes_per_cycle=1,
-        episode_steps=40,
-        learning_starts=20,
-        buffer_size=2000,
-        gradient_steps_per_cycle=2,
-        val_trials=1,
-        val_standard_episodes=1,
-        eval_every=1,
-        keep_top=1,
-        compile=False,
-    )
+    ov = dict(WARM_START_EPOCH, episodes_per_cycle=1, episode_steps=40)  # one episode per cycle, as the recipe
     res = train_recipe("efold-best-long", 1, ov, runs_root=tmp_path / "runs", progress=False, checkpoints=tmp_path)
     assert res.epochs == 1 and "(widened: nothing)" in capsys.readouterr().out
     assert load_policy_dir(res.run_dir / "policy").goal_dim == 7
