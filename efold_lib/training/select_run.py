@@ -197,7 +197,7 @@ def ship_selected(
     meta = dict((pick.metadata or {}).get("metadata") or {})
     meta["selection"] = sel.to_json()
     meta["name"] = name
-    src = f"top/epoch_{sel.pick_epoch:04d}" if "top" in Path(sel.pick).parts else "checkpoint.pt"
+    src = f"top/epoch_{sel.pick_epoch:04d}" if Path(sel.pick).parent.name == "top" else "checkpoint.pt"
     meta["checkpoint"] = (
         f"data/checkpoints/{run}/{src} (the policy exported at epoch {sel.pick_epoch}); the run resumes from "
         f"data/checkpoints/{run}/checkpoint.pt, its last epoch"
