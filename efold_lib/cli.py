@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -167,8 +168,10 @@ def _cmd_average(args: argparse.Namespace) -> int:
     meta = {
         **last,
         "name": args.out.name,
+        "checkpoint": "none: the average of the policies in averaged_from (each names its own run)",
         "averaged_from": sources,
         "averaging": "uniform weight average (SWA); first layer in raw-input coordinates, the last source's normaliser",
+        "average_command": shlex.join(["python", "-m", "efold_lib", "average", "--out", str(args.out), *args.policies]),
     }
     save_policy(avg, args.out, meta)
     sha = file_sha256(args.out / SAFETENSORS_NAME)

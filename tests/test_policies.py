@@ -5,6 +5,7 @@ from __future__ import annotations
 import pathlib
 import pickle
 import re
+import shlex
 import time
 import zipfile
 
@@ -544,6 +545,15 @@ def test_cli_average_writes_a_verified_policy(
     avg = load_policy(tmp_path / "avg")  # the SHA-256 is checked on load
     meta = avg.metadata["metadata"]
     assert [s["epoch"] for s in meta["averaged_from"]] == [3, 5] and "validation" not in meta and meta["epoch"] == 5
+    # the sidecar carries the one command that writes this average again, and names no training checkpoint
+    assert shlex.split(meta["average_command"])[3:] == [
+        "average",
+        "--out",
+        str(tmp_path / "avg"),
+        str(tmp_path / "a"),
+        str(tmp_path / "b"),
+    ]
+    assert meta["checkpoint"].startswith("none")
     obs = random_obs(np.random.default_rng(7), 4, policy=small_policy)
     np.testing.assert_allclose(avg.act(obs), small_policy.act(obs), atol=1e-5, rtol=0)
     capsys.readouterr()
