@@ -17,8 +17,24 @@ def test_turn_speed_on_a_ramp_that_settles():
     assert r["peak_rad_per_step"] == pytest.approx(0.125, abs=1e-12)
     # within 5 % (0.1 rad) of 2 rad only from 2.0 on (1.875 is 0.125 short): the 16th step after the onset
     assert r["settling_steps"] == 16
-    down = turn_speed(-ramp, onset, -amp)  # a step the other way has the same speeds
+    # its phases: 5 % turned (0.1 rad) at the first step, inside the band at the 16th, no overshoot
+    assert (r["start_steps"], r["reach_steps"], r["overshoot_pct"]) == (1, 16, 0.0)
+    down = turn_speed(-ramp, onset, -amp)  # a step the other way has the same speeds and phases
     assert down == r
+
+
+def test_step_phases_of_a_record_that_overshoots_and_rings():
+    from efold_lib.evaluation.speed import step_phases
+
+    onset, amp = 2, 1.0
+    # still for 3 steps after the onset, 0.25 rad per step up to 1.25 (25 % past), back to 1.0 at step 9
+    rec = np.array([0.0] * (onset + 4) + [0.25, 0.5, 0.75, 1.0, 1.25, 1.0] + [1.0] * 20)
+    p = step_phases(rec, onset, amp)
+    assert p == {"start_steps": 4, "reach_steps": 7, "overshoot_pct": pytest.approx(25.0)}
+    r = turn_speed(rec, onset, amp)
+    assert r["settling_steps"] == 9 and r["settling_steps"] - r["reach_steps"] == 2  # the stop: 2 steps
+    # a block that never moves has neither a start nor a reach
+    assert step_phases(np.zeros(30), onset, amp) == {"start_steps": None, "reach_steps": None, "overshoot_pct": 0.0}
 
 
 def test_a_record_that_never_settles_says_so_and_bad_input_is_refused():
@@ -38,6 +54,16 @@ def test_block_speed_of_a_real_policy_and_of_zero_actions():
     assert s["drops"] == 0 and len(s["rows"]) == 2
     assert 0.05 < s["sustained_rad_per_step_mean"] < 0.5  # it turns the block towards the goal
     assert s["sustained_rad_per_s_mean"] == pytest.approx(s["sustained_rad_per_step_mean"] / 0.04)
+    done = [x for x in s["rows"] if x["settling_steps"] is not None]
+    for x in done:  # a settled trial starts, then reaches the band, then stays in it
+        assert 0 < x["start_steps"] < x["reach_steps"] <= x["settling_steps"]
+    if done:
+        assert s["stop_steps_mean"] == pytest.approx(
+            np.mean([x["settling_steps"] for x in done]) - np.mean([x["reach_steps"] for x in done])
+        )
+        assert s["start_steps_mean"] == pytest.approx(np.mean([x["start_steps"] for x in done]))
+    else:
+        assert s["stop_steps_mean"] is None
     z = block_speed("zero", amplitudes=(2.0,), trials=1, steps=40)["amplitudes"]["2"]
     assert z["drops"] == 1 or z["sustained_rad_per_step_mean"] < s["sustained_rad_per_step_mean"] / 3
 
@@ -61,6 +87,13 @@ def test_the_large_step_screen_reports_the_worst_trial_and_marks_a_policy_that_n
     md = large_step_markdown(res).splitlines()
     assert [line.split(" | ")[0] for line in md[2:]] == ["| authors", "| still"]
     assert md[3].split(" | ")[1].split(" / ")[2] == "-"  # no worst settling for a record that never settles
+    from efold_lib.evaluation.speed import large_step_phase_markdown
+
+    ph = large_step_phase_markdown(res).splitlines()
+    assert [line.split(" | ")[0] for line in ph[2:]] == ["| authors", "| still"]
+    assert ph[3].split(" | ")[1] == "- / - / - / -"  # no phases for a policy with no settled trial
+    if a["2"]["settled"]:
+        assert ph[2].split(" | ")[1].split(" / ")[0] == f"{a['2']['start_steps_mean']:.1f}"
     with pytest.raises(ValueError, match="at least one"):
         large_step_screen({})
 

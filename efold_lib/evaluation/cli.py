@@ -294,7 +294,7 @@ def _cmd_rate_input(args: argparse.Namespace) -> int:
 
 def _cmd_large_steps(args: argparse.Namespace) -> int:
     from efold_lib.common import atomic_write
-    from efold_lib.evaluation.speed import large_step_markdown, large_step_screen
+    from efold_lib.evaluation.speed import large_step_markdown, large_step_phase_markdown, large_step_screen
 
     trials = int_arg(args.trials, "--trials", 1)
     specs: dict[str, object] = _policy_specs(args.policies or []) | _kept_specs(args.kept)
@@ -309,12 +309,14 @@ def _cmd_large_steps(args: argparse.Namespace) -> int:
     )
     data["machine"] = machine_info()
     emit_json(data, args.json)
+    tables = large_step_markdown(data) + "\nWhere the settling time goes (settled trials' means, steps):\n\n"
+    tables += large_step_phase_markdown(data)
     if args.markdown:
         try:
-            atomic_write(args.markdown, large_step_markdown(data))
+            atomic_write(args.markdown, tables)
         except OSError as exc:
             raise CliError(f"cannot write {args.markdown}: {exc.strerror or exc}") from None
-    print(large_step_markdown(data), end="", file=summary_stream(args.json))
+    print(tables, end="", file=summary_stream(args.json))
     return 0
 
 

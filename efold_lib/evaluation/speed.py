@@ -46,7 +46,39 @@ def turn_speed(angle: np.ndarray, onset: int, amplitude: float, fastest: int = F
         settle = int(outside[-1] + 1)
     else:
         settle = None  # still outside the band at the end of the record
-    return {"sustained_rad_per_step": float(top.mean()), "peak_rad_per_step": float(top[-1]), "settling_steps": settle}
+    return {
+        "sustained_rad_per_step": float(top.mean()),
+        "peak_rad_per_step": float(top[-1]),
+        "settling_steps": settle,
+        **step_phases(a, onset, amplitude),
+    }
+
+
+def step_phases(angle: np.ndarray, onset: int, amplitude: float) -> dict[str, Any]:
+    """Where a step's settling time goes, in steps from the onset, for a finite block angle record ``angle`` (rad)
+    and a step of ``amplitude`` rad at ``onset`` from a block at 0 rad:
+
+    ========================  ======================================================================================
+    ``start_steps``           the first step at which the block has turned 5 % of the amplitude towards the goal
+                              (the reaction), ``None`` if it never does
+    ``reach_steps``           the first step inside the 5 % band around the goal (the end of the approach), ``None``
+                              if it never gets there
+    ``overshoot_pct``         the largest excursion past the goal, in % of the amplitude (0 without one)
+    ========================  ======================================================================================
+
+    With the settling step of :func:`turn_speed`, ``settling - reach`` is the stop: the steps from first reaching
+    the band to staying in it."""
+    a = np.asarray(angle, dtype=float)[onset:]
+    toward = (a - a[0]) * np.sign(amplitude)
+    band = 0.05 * abs(amplitude)
+    started = np.nonzero(toward >= band)[0]
+    reached = np.nonzero(np.abs(a - amplitude) <= band)[0]
+    past = float(np.max((a - amplitude) * np.sign(amplitude)))
+    return {
+        "start_steps": int(started[0]) if started.size else None,
+        "reach_steps": int(reached[0]) if reached.size else None,
+        "overshoot_pct": 100.0 * max(past, 0.0) / abs(amplitude),
+    }
 
 
 def block_speed(
@@ -91,7 +123,16 @@ def block_speed(
         all_settled = len(settled) == len(rows)  # a dropped block has not settled
         sus = np.array([x["sustained_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
         peak = np.array([x["peak_rad_per_step"] for x in ok]) if ok else np.array([np.nan])
+        done = [x for x in ok if x["settling_steps"] is not None]
+        phases = {
+            f"{k}_mean": float(np.mean([x[k] for x in done])) if done else None
+            for k in ("start_steps", "reach_steps", "overshoot_pct")
+        }
+        phases["stop_steps_mean"] = (
+            float(np.mean([x["settling_steps"] - x["reach_steps"] for x in done])) if done else None
+        )
         out["amplitudes"][f"{amp:g}"] = {
+            **phases,  # over the settled trials: the reaction, the approach's end, the stop, the overshoot
             "sustained_rad_per_step_mean": float(sus.mean()),
             "sustained_rad_per_step_max": float(sus.max()),
             "peak_rad_per_step_mean": float(peak.mean()),
@@ -174,4 +215,21 @@ def large_step_markdown(screen: dict[str, Any]) -> str:
             drops = f" ({r['drops']} drops)" if r["drops"] else ""
             cells.append(f"{r['settled']}/{n} / {mean} / {worst} / {r['sustained_rad_per_s_mean']:.2f}{drops}")
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {censored_settling(screen, label):.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def large_step_phase_markdown(screen: dict[str, Any]) -> str:
+    """Where :func:`large_step_screen`'s settling time goes (:func:`step_phases`), one row per policy: per amplitude
+    the settled trials' mean reaction (``start``), first entry into the band (``reach``), stop (settling minus
+    reach) and overshoot (% of the amplitude); '-' where no trial settled."""
+    amps = ("2", "3")
+    head = "| policy | " + " | ".join(f"{a} rad: start / reach / stop / overshoot %" for a in amps) + " |"
+    lines = [head, "|---|" + "---|" * len(amps)]
+    for label, res in screen["policies"].items():
+        cells = []
+        for a in amps:
+            r = res[a]
+            keys = ("start_steps_mean", "reach_steps_mean", "stop_steps_mean", "overshoot_pct_mean")
+            cells.append(" / ".join("-" if r.get(k) is None else f"{r[k]:.1f}" for k in keys))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
