@@ -211,3 +211,25 @@ def test_the_papers_fig5_levels_are_read_from_its_tables_file(tmp_path):
         assert load_paper_tables().training_final == {k.lower(): float(v) for k, v in want.items()}
     missing = load_paper_tables(tmp_path / "absent.json")
     assert missing.training_final == {} and "not in this checkout" in missing.missing
+
+
+def test_every_shipped_policy_says_how_to_regenerate_it():
+    """Each trained policy in data/policies/ names the command that trains its run and the one that picks its epoch,
+    and names a recipe that exists; a policy that no command recreates (an old hand-forked lineage) says so."""
+    from efold_lib.paths import POLICIES_DIR
+
+    sidecars = sorted(POLICIES_DIR.glob("*/policy.json"))
+    assert len(sidecars) >= 10  # the shipped set, not an empty folder
+    for path in sidecars:
+        meta = json.loads(path.read_text())["metadata"]
+        if "regenerate" in meta:
+            assert meta["regenerate"].startswith("no single command") and "--recipe efold-best" in meta["regenerate"]
+            assert "command" not in meta
+            continue
+        train, pick = meta["command"].split(), (meta.get("ship_command") or meta.get("average_command") or "").split()
+        assert train[:4] == ["python", "-m", "efold_lib", "train"], path
+        assert pick[:3] == ["python", "-m", "efold_lib"] and pick[3] in ("ship-selected", "ship-median", "average"), (
+            path
+        )
+        recipe = train[train.index("--recipe") + 1]
+        assert recipe == meta["recipe"] and recipes.load_recipe(recipe).name == recipe, path
