@@ -85,6 +85,26 @@ def seam_steps(seed: int, hold: int = 60, n: int = 6) -> SequentialGoals:
     return SequentialGoals(angles, [hold] * len(angles))
 
 
+JUMP_HOLD_STEPS: tuple[int, int] = (20, 50)
+"""Steps each goal of :func:`held_jumps` is held, drawn uniformly in this range (both ends included)."""
+
+
+def held_jumps(seed: int, horizon: int, hold_steps: tuple[int, int] = JUMP_HOLD_STEPS) -> SequentialGoals:
+    """Held goals that jump: uniform random angles in [-pi, pi), each held for a uniform random ``hold_steps``
+    count, covering ``horizon`` steps (seeded). A step of up to pi from a block that has been holding a goal, as the
+    large steps and the validation's later goals ask, which upstream's one held goal per episode only asks from the
+    reset pose (the training option ``jump_fraction``)."""
+    lo, hi = (int(hold_steps[0]), int(hold_steps[1]))
+    if not 1 <= lo <= hi or horizon < 1:
+        raise ValueError(f"need 1 <= hold_steps[0] <= hold_steps[1] and horizon >= 1, got {hold_steps!r}, {horizon!r}")
+    rng = np.random.default_rng(int(seed))
+    holds: list[int] = []
+    while sum(holds) < horizon:
+        holds.append(int(rng.integers(lo, hi + 1)))
+    angles = rng.uniform(-math.pi, math.pi, len(holds))
+    return SequentialGoals(angles, holds)
+
+
 MOTIONS: dict[str, str] = {
     "chirp": "0.6 rad sinusoid, frequency rising 0.03 -> 0.2 rad/step over 300 steps (peak 3 rad/s)",
     "triangle": "sweeps between -1.5 and 1.5 rad at 3 rad/s, reversing instantly",

@@ -344,3 +344,18 @@ def test_random_human_like() -> None:
     x, y = random_human_like(rng), random_human_like(rng)
     assert x.seed != y.seed
     np.testing.assert_array_equal(HumanLike(x.seed).values(1000), x.values(1000))
+
+
+def test_held_jumps_hold_each_goal_20_to_50_steps_and_cover_the_horizon():
+    from efold_lib.goal_moves import held_jumps
+
+    g = held_jumps(7, horizon=101)
+    assert g.total_steps >= 101 and g.total_steps - int(g.hold_steps[-1]) < 101  # just enough segments
+    assert np.all((g.hold_steps >= 20) & (g.hold_steps <= 50)) and np.all(np.abs(g.angles) <= math.pi)
+    values = G.evaluate(g, 101)
+    assert len(np.unique(values)) == len(g.angles)  # held, then a jump to a new goal at each switch
+    assert np.array_equal(G.evaluate(held_jumps(7, horizon=101), 101), values)  # seeded
+    assert not np.array_equal(G.evaluate(held_jumps(8, horizon=101), 101), values)
+    for bad in (dict(horizon=0), dict(horizon=10, hold_steps=(0, 5)), dict(horizon=10, hold_steps=(9, 5))):
+        with pytest.raises(ValueError, match="hold_steps"):
+            held_jumps(1, **bad)

@@ -233,3 +233,25 @@ def test_every_shipped_policy_says_how_to_regenerate_it():
         )
         recipe = train[train.index("--recipe") + 1]
         assert recipe == meta["recipe"] and recipes.load_recipe(recipe).name == recipe, path
+
+
+def test_efold_best_jumps_is_bests_last_stage_plus_jumping_held_goals():
+    """The jump A/B's recipe is the parent run's own settings (its committed config) except the fine-tune's length,
+    the parent it starts from and jump_fraction, so `--jump-fraction 0` is the same fine-tune without jumps."""
+    from efold_lib.staged import CHECKPOINTS_DIR
+
+    rec = recipes.load_recipe("efold-best-jumps")
+    cfg = dataclasses.asdict(recipes.config(rec, 1, 1, None))
+    parent = json.loads((CHECKPOINTS_DIR / cfg["init_from"] / "config.json").read_text())
+    newer = {"jump_fraction", "init_from", "recipe", "overrides"}  # fields the parent's config predates or differs in
+    differ = {
+        k
+        for k, v in cfg.items()
+        if k in parent and k not in newer and (list(v) if isinstance(v, tuple) else v) != parent[k]
+    }
+    assert differ == {"epochs"} and cfg["epochs"] == 16 and cfg["jump_fraction"] == 0.5
+    defaults = TrainConfig()
+    for k in set(cfg) - set(parent) - newer:  # settings added after the parent ran are at their defaults
+        assert cfg[k] == getattr(defaults, k) or k in ("precision", "compile", "collector", "async_validation"), k
+    control = recipes.config(rec, 1, 1, {"jump_fraction": 0.0})
+    assert run_name(control) == "efold-best-jumps-jumpfraction0-seed1" and control.jump_fraction == 0.0

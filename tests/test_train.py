@@ -930,3 +930,43 @@ def test_spread_check_counts_the_epochs_inside_the_seeds_range(tmp_path):
         spread_check("new", ["seed0"], 9, 10, tmp_path)
     with pytest.raises(KeyError, match="no training curve 'gone'"):
         spread_check("gone", ["seed0"], 1, 10, tmp_path)
+
+
+def test_jumping_held_goals_replace_upstreams_held_goal_in_their_share_and_leave_other_runs_alone():
+    from efold_lib.env import make_env
+    from efold_lib.goal_trajectories import SequentialGoals
+
+    def sources(**kw):
+        """The goal source of each of 12 seeded resets (None: upstream's held goal) and the reset's goal angle."""
+        env = HumanGoalCurriculum(make_env("sparse", max_steps=50, terminate_on_drop=False), **kw)
+        out = []
+        seen = []
+        original = env.env.reset
+
+        def spy(*, seed=None, options=None):
+            if seed is None:  # not the call that only seeds the generator
+                seen.append((options or {}).get("goal_source"))
+            return original(seed=seed, options=options)
+
+        env.env.reset = spy
+        env.reset(seed=3)
+        for _ in range(11):
+            obs, _ = env.reset()
+            out.append(float(obs["desired_goal"][6]))
+        env.close()
+        return seen, out
+
+    jumps, _ = sources(human_fraction=0.0, jump_fraction=1.0)
+    assert all(isinstance(s, SequentialGoals) and len(s.angles) >= 2 for s in jumps)  # every held episode jumps
+    half, _ = sources(human_fraction=0.5, jump_fraction=0.5)
+    kinds = {type(s).__name__ for s in half}
+    assert kinds == {"HumanLike", "SequentialGoals", "NoneType"}  # all three kinds in 12 episodes
+    # jump_fraction 0 draws nothing more: the same episodes, goal for goal, as a wrapper without the option
+    assert sources(human_fraction=0.5, jump_fraction=0.0)[1] == sources(human_fraction=0.5)[1]
+
+
+def test_jump_fraction_is_checked():
+    for bad in (dict(jump_fraction=1.5), dict(jump_fraction=-0.1), dict(jump_fraction=0.5, human_fraction=1.0)):
+        with pytest.raises(ValueError, match="jump_fraction"):
+            TrainConfig(**bad).validate()
+    TrainConfig(jump_fraction=0.5, human_fraction=0.5).validate()

@@ -34,7 +34,9 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
             goal_rate=cfg.goal_rate,
             **reward_kwargs(cfg),
         )
-        return HumanGoalCurriculum(env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction)
+        return HumanGoalCurriculum(
+            env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction, cfg.jump_fraction
+        )
 
     if cfg.n_envs > 1:
         from stable_baselines3.common.vec_env import SubprocVecEnv

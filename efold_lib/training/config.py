@@ -144,6 +144,12 @@ class TrainConfig:
     """Maximum goal speed of the human-like generator (rad/s; ``train --human-max-speed``). The default 2.0 is below
     the fastest sinusoid of the metrics protocol, ``alpha * omega * 25 Hz`` = 2.5 rad/s at (1 rad, 0.1 rad/step), so a
     policy trained at 2.0 never saw a goal that fast; 3.0 covers every protocol condition."""
+    jump_fraction: float = 0.0
+    """With ``human_goals`` and ``human_fraction < 1``: the share of the held-goal episodes whose goal jumps, held
+    goals each kept 20-50 steps and then replaced by a uniform random one (:func:`efold_lib.goal_moves.held_jumps`).
+    Upstream's one held goal asks for a large step only from the reset pose; these ask for it from a block that has
+    been holding a goal, as a large step and the validation's later goals do. 0.0 (every run before this field): none,
+    and the episodes' random draws are those of a run without the field."""
     goal_rate: bool = False
     """Give the policy the end effect's rotational speed: the goals get an eighth entry, the goal's rate and the
     block's own (rad/s; :class:`efold_lib.env.EfoldBlockEnv` ``goal_rate``). HER relabels it with the block's rate,
@@ -283,6 +289,12 @@ class TrainConfig:
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
         if not (isinstance(self.human_fraction, (int, float)) and 0.0 <= float(self.human_fraction) <= 1.0):
             raise ValueError(f"human_fraction must be a number in [0, 1], got {self.human_fraction!r}")
+        if not (isinstance(self.jump_fraction, (int, float)) and 0.0 <= float(self.jump_fraction) <= 1.0):
+            raise ValueError(f"jump_fraction must be a number in [0, 1], got {self.jump_fraction!r}")
+        if self.jump_fraction and not (self.human_goals and float(self.human_fraction) < 1.0):
+            raise ValueError(
+                "jump_fraction > 0 needs human_goals and human_fraction < 1 (it acts on held-goal episodes)"
+            )
         if not (
             isinstance(self.human_max_speed, (int, float))
             and not isinstance(self.human_max_speed, bool)

@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from efold_lib import goals as goals_mod
 from efold_lib.env import EfoldBlockEnv
+from efold_lib.goal_moves import held_jumps
 from efold_lib.training.her import EfoldHerReplayBuffer
 
 
@@ -60,7 +61,8 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
     environment's own generator (so a seeded run is reproducible) and a random
     initial pose (upstream's uniform draw). With ``human_fraction < 1`` each episode
     gets the moving goal with that probability (drawn from the same generator) and
-    upstream's held goal otherwise.
+    upstream's held goal otherwise; with ``jump_fraction > 0`` that share of the held-goal episodes gets held goals
+    that jump (:func:`efold_lib.goal_moves.held_jumps`) instead.
     """
 
     def __init__(
@@ -70,10 +72,12 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
         max_speed: float = 2.0,
         clip_obs: float = 200.0,
         human_fraction: float = 1.0,
+        jump_fraction: float = 0.0,
     ):
         super().__init__(env)
         self.human_goals = human_goals
         self.human_fraction = float(human_fraction)
+        self.jump_fraction = float(jump_fraction)
         self.max_speed = max_speed
         self.clip_obs = clip_obs
 
@@ -93,10 +97,12 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
                 base.reset(seed=seed)  # seed the generator first
                 seed = None
             # the fraction's draw only when there is a mix, so runs at 1.0 keep their random stream
+            horizon = (base.max_steps or 1000) + 1
             if self.human_fraction >= 1.0 or base.np_random.random() < self.human_fraction:
-                horizon = (base.max_steps or 1000) + 1
                 goal_seed = int(base.np_random.integers(2**31 - 1))
                 options["goal_source"] = goals_mod.HumanLike(goal_seed, horizon=horizon, max_speed=self.max_speed)
+            elif self.jump_fraction > 0.0 and base.np_random.random() < self.jump_fraction:  # no draw at 0.0
+                options["goal_source"] = held_jumps(int(base.np_random.integers(2**31 - 1)), horizon)
             # otherwise: upstream's held goal this episode
         obs, info = self.env.reset(seed=seed, options=options)
         return self._clip(obs), info
