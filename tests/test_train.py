@@ -961,8 +961,11 @@ def test_jumping_held_goals_replace_upstreams_held_goal_in_their_share_and_leave
     half, _ = sources(human_fraction=0.5, jump_fraction=0.5)
     kinds = {type(s).__name__ for s in half}
     assert kinds == {"HumanLike", "SequentialGoals", "NoneType"}  # all three kinds in 12 episodes
-    # jump_fraction 0 draws nothing more: the same episodes, goal for goal, as a wrapper without the option
-    assert sources(human_fraction=0.5, jump_fraction=0.0)[1] == sources(human_fraction=0.5)[1]
+    # jump_fraction 0 draws nothing more (runs before the option keep their episodes): any share above 0 draws once
+    # per held episode, which shifts every later episode's goal even when no episode jumps
+    tiny = sources(human_fraction=0.5, jump_fraction=1e-12)
+    assert {type(s).__name__ for s in tiny[0]} == {"HumanLike", "NoneType"}  # no jump at that share
+    assert tiny[1] != sources(human_fraction=0.5, jump_fraction=0.0)[1] == sources(human_fraction=0.5)[1]
 
 
 def test_jump_fraction_is_checked():
