@@ -94,7 +94,8 @@ def block_speed(
     0 rad), the step's rate given as ``step_rate`` (:data:`STEP_RATES`). Returns per amplitude the trials and their
     summary: mean sustained and peak speed (rad/step and rad/s), the largest sustained speed, the settled trials and
     their mean settling steps, whether every trial settled and then the worst one's settling step (else ``None``),
-    and the drops."""
+    the drops, and the settled trials' mean :func:`step_phases` (``start_steps_mean``, ``reach_steps_mean``,
+    ``overshoot_pct_mean``) and stop (``stop_steps_mean``, settling minus reach; all ``None`` when none settled)."""
     if trials < 1 or steps <= onset + FASTEST:
         raise ValueError(f"need trials >= 1 and steps > onset + {FASTEST}, got {trials}, {steps}")
     if step_rate not in STEP_RATES:
