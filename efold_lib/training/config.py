@@ -287,10 +287,10 @@ class TrainConfig:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
         if not (isinstance(self.sparse_threshold, (int, float)) and 0.0 < float(self.sparse_threshold) < math.pi):
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
-        if not (isinstance(self.human_fraction, (int, float)) and 0.0 <= float(self.human_fraction) <= 1.0):
-            raise ValueError(f"human_fraction must be a number in [0, 1], got {self.human_fraction!r}")
-        if not (isinstance(self.jump_fraction, (int, float)) and 0.0 <= float(self.jump_fraction) <= 1.0):
-            raise ValueError(f"jump_fraction must be a number in [0, 1], got {self.jump_fraction!r}")
+        for name in ("human_fraction", "jump_fraction"):  # shares of the training episodes
+            share = getattr(self, name)
+            if not (isinstance(share, (int, float)) and 0.0 <= float(share) <= 1.0):
+                raise ValueError(f"{name} must be a number in [0, 1], got {share!r}")
         if self.jump_fraction and not (self.human_goals and float(self.human_fraction) < 1.0):
             raise ValueError(
                 "jump_fraction > 0 needs human_goals and human_fraction < 1 (it acts on held-goal episodes)"
