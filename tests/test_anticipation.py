@@ -403,6 +403,68 @@ def test_the_leash_acts_on_a_large_step_and_leaves_a_small_sinusoid_alone():
     assert 1 <= leashed.leashed_steps < 30 and not np.array_equal(a.actions[10:], b.actions[10:])
 
 
+def test_the_error_gain_shows_a_multiple_of_the_error_near_the_goal_and_nothing_past_its_reach():
+    """``+errK``: the goal shown is turned further by ``K`` times the block's wrapped error to the real goal, after the
+    lead, held within ``ERR_GAIN_REACH`` of the block; a goal that is already that far is shown as it is."""
+    from efold_lib.evaluation.anticipation import ERR_GAIN_REACH, AutoLeadPolicy, LeadPolicy, policy_from_spec
+
+    assert ERR_GAIN_REACH == 2.0
+    pol = LeadPolicy(type("Inner", (), {"act": lambda self, obs: np.zeros(20)})(), 0.0, err_gain=1.0)
+    turn = pol.gain_turn(np.array([0.3, -0.3, 1.5, -1.5, 2.5, 3.1]), 0.0, np.zeros(6))
+    np.testing.assert_allclose(turn, [0.3, -0.3, 0.5, -0.5, 0.0, 0.0])  # 1x the error, then held at the reach
+    assert pol.gain_turn(-3.1, 0.0, 3.1) == pytest.approx(2 * math.pi - 6.2)  # across the seam: the wrapped error
+    assert pol.gain_turn(0.5, 0.4, 0.0) == pytest.approx(0.5)  # after a lead: the led goal 0.9 away, then + 0.5
+    assert pol.gain_turn(1.5, 0.4, 0.0) == pytest.approx(0.1)  # the led goal at 1.9: up to the reach and no farther
+
+    seen = []
+    inner = type("Inner", (), {"act": lambda self, obs: seen.append(obs["desired_goal"]) or np.zeros(20)})()
+    gained = LeadPolicy(inner, 0.0, err_gain=2.0)
+    env = make_env("sparse", goal_rate=True)
+    obs, _ = env.reset(seed=0, options={"initial_angle": 0.0})
+    b = float(quat_yaw(obs["achieved_goal"][3:7]))
+    near = env.set_goal(b + 0.1, rate=0.7)
+    gained.act(near)
+    assert float(quat_yaw(seen[-1][3:7])) == pytest.approx(b + 0.3)  # the error shown 3x
+    assert seen[-1][7] == pytest.approx(0.7)  # the real goal's rate passed on
+    far = env.set_goal(b + 2.5, rate=0.0)
+    gained.act(far)
+    np.testing.assert_allclose(seen[-1], far["desired_goal"], atol=1e-12)  # a large step's goal: as it is
+    env.close()
+
+    auto = policy_from_spec("best+autolead+err1+leash1.5")
+    assert isinstance(auto, AutoLeadPolicy) and (auto.err_gain, auto.leash) == (1.0, 1.5)
+    assert auto.name == "best+autolead+err1+leash1.5"
+    only = policy_from_spec("best+err0.5")
+    assert type(only) is LeadPolicy and (only.lead_s, only.err_gain, only.leash) == (0.0, 0.5, 0.0)
+    assert policy_from_spec("best+lead0.2+err2").err_gain == 2.0
+    with pytest.raises(ValueError, match="error gain"):
+        policy_from_spec("best+err0")
+    with pytest.raises(ValueError, match="err_gain"):
+        LeadPolicy("best", 0.0, err_gain=float("nan"))
+
+
+def test_the_error_gain_holds_a_goal_closer_and_leaves_the_autolead_measuring_the_hands_lag():
+    """On a held goal, ``best+err1`` ends nearer the goal than ``best`` in the same trials; with ``+autolead`` the
+    estimator is fed the led goal (before the gain), so the lag it measures is the hand's, not the gain's offset."""
+    from efold_lib.evaluation.anticipation import policy_from_spec
+    from efold_lib.evaluation.rollouts import rollout
+    from efold_lib.evaluation.trials import resolve_policy
+    from efold_lib.goals import Sinusoid, Step
+    from efold_lib.metrics import wrap_angle
+
+    plain, gained = resolve_policy("best"), policy_from_spec("best+err1")
+    errs = {"plain": [], "gained": []}
+    for seed in range(4):
+        for key, pol in (("plain", plain), ("gained", gained)):
+            r = rollout(pol, Step(10, 0.6), 100, seed=seed)
+            assert not r.dropped
+            errs[key].append(float(np.mean(np.abs(wrap_angle(r.angle[60:] - r.goal[60:])))))
+    assert np.mean(errs["gained"]) < np.mean(errs["plain"])
+    auto = policy_from_spec("best+autolead+err1")
+    r = rollout(auto, Sinusoid(1.0, 0.05), 300, seed=3)
+    assert not r.dropped and 0.0 <= auto.lag.lag_s <= 0.4 and auto.lag.updates >= 3
+
+
 def test_every_rollout_protocol_starts_a_policys_episode():
     """A policy with a per-episode state hears of every reset: one ``start_episode()`` per trial or episode."""
     from efold_lib.evaluation.rollouts import rollout, sequential_validation, standard_episodes

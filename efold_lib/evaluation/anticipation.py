@@ -14,9 +14,11 @@ A policy is given by name or path, or as ``NAME+leadS``: policy ``NAME`` behind 
 (:class:`LeadPolicy`) with a lead of ``S`` seconds, the teleoperation safety layer's command prediction applied to
 the goal the policy sees; or as ``NAME+autolead``: the same predictor with the lead the safety layer's
 ``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
-Either, or ``NAME`` alone, may end in ``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead,
-so the goal shown stays within ``R`` rad of the block on the side the goal went (``best+leash1.5``,
-``best+autolead+leash1.5``).
+Any of them may go on with ``+errK``: an error gain, the goal shown turned further by ``K`` times the block's wrapped
+error to the real goal, a proportional outer loop around the policy (:class:`LeadPolicy`). Any of them may end in
+``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead and the gain, so the goal shown stays
+within ``R`` rad of the block on the side the goal went (``best+leash1.5``, ``best+autolead+leash1.5``,
+``best+autolead+err1``).
 """
 
 from __future__ import annotations
@@ -44,6 +46,11 @@ from efold_lib.teleop.safety import leash_target
 ANTICIPATE_SEED: int = 70_000
 """First seed of the motion suite's trials (apart from the tables' and the speed test's)."""
 
+ERR_GAIN_REACH: float = 2.0
+"""Farthest (rad) the error gain puts the goal shown from the block: past it the gain adds nothing, so a goal that
+is already this far (a large step) is shown as it is, and the shown goal never nears the +-pi offset whose
+direction a policy cannot tell."""
+
 
 class LeadPolicy:
     """``policy`` shown a goal that leads the real one by ``lead_s`` seconds along the goal's rate.
@@ -54,6 +61,12 @@ class LeadPolicy:
     the goal's own hemisphere. This is the teleoperation layer's command prediction (``SafetyConfig.lead_s``) with a
     one-step slope, a hand-tuned lead per policy; stateless without a leash, so trials cannot leak into each other.
 
+    ``err_gain > 0`` then turns the led goal further by ``err_gain`` times the block's wrapped error to the real goal
+    (``achieved_goal`` against ``desired_goal``): near the goal the policy is shown ``1 + err_gain`` times the real
+    error, so a policy that stops correcting inside its reward threshold stops ``1 + err_gain`` times closer. The
+    gain adds nothing past :data:`ERR_GAIN_REACH` rad between block and shown goal (and never pulls a led goal that
+    is farther back). Stateless: a proportional outer loop with no memory.
+
     ``leash > 0`` adds the safety layer's goal leash (``SafetyConfig.leash``) after the lead: the led goal is held to
     at most ``leash`` rad from the block's angle (``achieved_goal``), on the side the goal went. Both angles are
     unwrapped over the episode (:meth:`start_episode`, which the rollouts call after each reset), and while it acts
@@ -61,15 +74,23 @@ class LeadPolicy:
     """
 
     def __init__(
-        self, policy: Any, lead_s: float, max_lead: float = MAX_LEAD, name: str | None = None, leash: float = 0.0
+        self,
+        policy: Any,
+        lead_s: float,
+        max_lead: float = MAX_LEAD,
+        name: str | None = None,
+        leash: float = 0.0,
+        err_gain: float = 0.0,
     ) -> None:
-        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash)):
+        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash, err_gain)):
             raise ValueError(
-                f"lead_s, max_lead and leash must be finite and >= 0, got {lead_s!r}, {max_lead!r}, {leash!r}"
+                "lead_s, max_lead, leash and err_gain must be finite and >= 0, "
+                f"got {lead_s!r}, {max_lead!r}, {leash!r}, {err_gain!r}"
             )
         self.policy = resolve_policy(policy)
         self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
-        suffix = f"+leash{leash:g}" if leash > 0 else ""
+        self.err_gain = float(err_gain)
+        suffix = (f"+err{err_gain:g}" if err_gain > 0 else "") + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
         self._goal_u, self._block_u = Unwrapper(), Unwrapper()  # the leash's goal and block angles, unwrapped
         self._sent_u: float | None = None  # the last goal shown (unwrapped rad), for its rate while leashed
@@ -88,21 +109,37 @@ class LeadPolicy:
         return self._lead_s
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
-        return self.policy.act({**obs, "desired_goal": self._shown(obs)})
+        return self.policy.act({**obs, "desired_goal": self._shown(obs)[1]})
 
-    def _shown(self, obs: dict[str, Any]) -> np.ndarray:
-        """The goal the policy is shown: the real one turned by the lead along its rate, the rate kept."""
+    def _shown(self, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """The led goal (the real one turned by the lead along its rate) and the goal the policy is shown (the led one
+        after the error gain and the leash), both with the real goal's rate kept."""
         goal = np.asarray(obs["desired_goal"], dtype=np.float64)
         if goal.shape[-1] != 8:
             raise ValueError(f"{type(self).__name__} reads the goal's rate: make the env with goal_rate=True")
         lead = np.clip(self.lead_s * goal[..., 7], -self.max_lead, self.max_lead)
-        shown = goal.copy()  # the rate entry stays: a policy with the rate input reads it, one without reads 7 entries
+        led = goal.copy()  # the rate entry stays: a policy with the rate input reads it, one without reads 7 entries
         # turned, not rebuilt from its yaw: the env writes a goal past +-pi with w < 0, a network reads q and -q as
         # different inputs, and turning the quaternion itself keeps its hemisphere
-        shown[..., 3:7] = turn_about_z(goal[..., 3:7], lead)
+        led[..., 3:7] = turn_about_z(goal[..., 3:7], lead)
+        shown, turn = led.copy(), 0.0
+        if self.err_gain > 0:
+            block = quat_yaw(np.asarray(obs["achieved_goal"], dtype=np.float64)[..., 3:7])
+            turn = self.gain_turn(quat_yaw(goal[..., 3:7]), lead, block)
+            shown[..., 3:7] = turn_about_z(led[..., 3:7], turn)
         if self.leash > 0:
-            self._leash(obs, goal, shown, lead)
-        return shown
+            self._leash(obs, goal, shown, lead + turn)
+        return led, shown
+
+    def gain_turn(self, goal_yaw: Any, lead: Any, block_yaw: Any) -> Any:
+        """How far (rad) the error gain turns the led goal: ``err_gain`` times the block's wrapped error to the real
+        goal, held so the shown goal stays within :data:`ERR_GAIN_REACH` of the block (a led goal already farther is
+        left where it is). Vectorised over the angles (rad)."""
+        err = wrap_angle(np.asarray(goal_yaw, dtype=np.float64) - block_yaw)
+        led = err + lead  # the led goal's offset from the block (the lead is at most MAX_LEAD, so no second wrap)
+        want = led + self.err_gain * err
+        held = np.clip(want, -ERR_GAIN_REACH, ERR_GAIN_REACH)
+        return np.where(np.abs(led) >= ERR_GAIN_REACH, 0.0, held - led)
 
     def _leash(self, obs: dict[str, Any], goal: np.ndarray, shown: np.ndarray, lead: Any) -> None:
         """Hold the led goal ``shown`` (in place) within the leash of the block, both unwrapped over the episode."""
@@ -135,10 +172,11 @@ class AutoLeadPolicy(LeadPolicy):
         max_lead: float = MAX_LEAD,
         name: str | None = None,
         leash: float = 0.0,
+        err_gain: float = 0.0,
     ) -> None:
         self.lag = LagEstimator(initial_s=initial_s)
-        super().__init__(policy, initial_s, max_lead, name=name, leash=leash)
-        suffix = f"+leash{leash:g}" if leash > 0 else ""
+        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, err_gain=err_gain)
+        suffix = (f"+err{err_gain:g}" if err_gain > 0 else "") + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{suffix}"
 
     @property
@@ -155,29 +193,37 @@ class AutoLeadPolicy(LeadPolicy):
         achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
         if achieved.ndim != 1:
             raise ValueError("AutoLeadPolicy acts on one observation at a time (its lag estimate is per episode)")
-        shown = self._shown(obs)
-        self.lag.update(float(quat_yaw(shown[3:7])), float(quat_yaw(achieved[3:7])))
+        led, shown = self._shown(obs)
+        # the lag behind the led goal, before the error gain: the gain's own offset is not the hand's lag
+        self.lag.update(float(quat_yaw(led[3:7])), float(quat_yaw(achieved[3:7])))
         return self.policy.act({**obs, "desired_goal": shown})
 
 
 def policy_from_spec(spec: Any) -> Any:
-    """A policy object from a name, a path, an object, ``NAME+leadS`` (:class:`LeadPolicy`) or ``NAME+autolead``
-    (:class:`AutoLeadPolicy`), any of them with ``+leashR`` at the end (the goal leash, after the lead)."""
-    if isinstance(spec, str):
-        base, leash = spec, 0.0
-        m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", spec)
-        if m:
-            base, leash = m.group(1), float(m.group(2))
-            if leash <= 0:
-                raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
-        m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
-        if m:
-            return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash)
-        m = re.fullmatch(r"(.+)\+autolead", base)
-        if m:
-            return AutoLeadPolicy(m.group(1), name=spec, leash=leash)
-        if leash > 0:
-            return LeadPolicy(base, 0.0, name=spec, leash=leash)
+    """A policy object from a name, a path, an object, or a spec ``NAME[+leadS|+autolead][+errK][+leashR]``:
+    ``+leadS`` and ``+autolead`` the lead predictor (:class:`LeadPolicy`, :class:`AutoLeadPolicy`), ``+errK`` the
+    error gain after the lead, ``+leashR`` the goal leash after both."""
+    if not isinstance(spec, str):
+        return resolve_policy(spec)
+    base, leash, gain = spec, 0.0, 0.0
+    m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", base)
+    if m:
+        base, leash = m.group(1), float(m.group(2))
+        if leash <= 0:
+            raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
+    m = re.fullmatch(r"(.+)\+err([0-9]+(?:\.[0-9]*)?)", base)
+    if m:
+        base, gain = m.group(1), float(m.group(2))
+        if gain <= 0:
+            raise ValueError(f"an error gain must be > 0, got {spec!r}")
+    m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
+    if m:
+        return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain)
+    m = re.fullmatch(r"(.+)\+autolead", base)
+    if m:
+        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain)
+    if leash > 0 or gain > 0:
+        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain)
     return resolve_policy(spec)
 
 

@@ -203,8 +203,8 @@ def _cmd_tables(args: argparse.Namespace) -> int:
 
 
 def _policy_specs(specs: list[str]) -> dict[str, object]:
-    """The comparison's policy specs (``NAME``, ``NAME+leadS``, ``NAME+autolead``, ``...+leashR``) as policy objects,
-    label -> policy; a spec that does not load is a :class:`CliError` with its first line."""
+    """The comparison's policy specs (``NAME``, ``NAME+leadS``, ``NAME+autolead``, ``...+errK``, ``...+leashR``) as
+    policy objects, label -> policy; a spec that does not load is a :class:`CliError` with its first line."""
     from efold_lib.evaluation.anticipation import policy_from_spec
 
     out: dict[str, object] = {}
@@ -474,7 +474,7 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         action="extend",
         default=None,
-        help="policy names or paths, or the comparison's specs (NAME+leadS, NAME+autolead, ...+leashR)",
+        help="policy names or paths, or the comparison's specs (NAME+leadS, NAME+autolead, ...+errK, ...+leashR)",
     )
     _kept_arg(s)
     s.add_argument("--trials", default="10", help="trials per amplitude (default 10, seeds 60000...)")
