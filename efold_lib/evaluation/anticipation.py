@@ -30,14 +30,16 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.common import DT, MAX_LEAD, finite_or_none
+from efold_lib.common import DT, MAX_LEAD, TEST_SEED, finite_or_none
 from efold_lib.env import quat_yaw
+from efold_lib.evaluation.parallel import check_positive_int
 from efold_lib.evaluation.protocols import sinusoid_protocol, step_protocol
 from efold_lib.evaluation.rollouts import rollout
 from efold_lib.evaluation.speed import block_speed
-from efold_lib.evaluation.trials import resolve_policy
+from efold_lib.evaluation.trials import SINUSOID_CONDITIONS, SINUSOID_STEPS, resolve_policy
 from efold_lib.goal_moves import MOTIONS, motion
-from efold_lib.metrics import saturation_pct, wrap_angle
+from efold_lib.goals import Sinusoid
+from efold_lib.metrics import saturation_pct, wrap_angle, wrapped_mse
 from efold_lib.rotations import turn_about_z
 from efold_lib.sensors.base import Unwrapper
 from efold_lib.teleop.lag import LagEstimator
@@ -245,6 +247,71 @@ def delay_steps(angle: Any, goal: Any, max_lag: int = 25) -> float:
         den = c0 - 2 * c1 + c2
         return float(lags[i] + (0.5 * (c0 - c2) / den if den > 0 else 0.0))
     return float(lags[i])
+
+
+def delay_aligned_mse(angle: Any, goal: Any, max_lag: int = 25) -> tuple[float, float]:
+    """What a perfect compensation of the block's delay would leave: the wrapped MSE (rad^2) of ``angle`` against
+    ``goal`` shifted by their best-fit delay (:func:`delay_steps`, interpolated between steps over the unwrapped
+    goal, on the steps the shift covers), and that delay (steps). Both records are rad, one value per step."""
+    d = delay_steps(angle, goal, max_lag)
+    a, g = np.asarray(angle, dtype=float), np.unwrap(np.asarray(goal, dtype=float))
+    t = np.arange(a.size, dtype=float)
+    src = t - d
+    ok = (src >= 0) & (src <= a.size - 1)
+    return float(np.mean(wrap_angle(a[ok] - np.interp(src[ok], t, g)) ** 2)), d
+
+
+def lag_shape(policy: Any, trials: int = 20, seed: int = TEST_SEED) -> list[dict[str, Any]]:
+    """Table II's MSE split into lag and shape: per cell of :data:`SINUSOID_CONDITIONS`, over the completed trials
+    (the sinusoid protocol's trials, seeds ``seed + i``, so ``mse`` repeats its cells), the mean wrapped MSE, the
+    mean :func:`delay_aligned_mse` and the mean best-fit delay (steps, positive = the block behind)."""
+    check_positive_int(trials, "trials")
+    pol = policy_from_spec(policy)
+    out = []
+    for alpha, omega in SINUSOID_CONDITIONS:
+        done = []
+        for i in range(trials):
+            r = rollout(pol, Sinusoid(alpha, omega), SINUSOID_STEPS, seed=seed + i, initial_angle=0.0)
+            if r.dropped or r.diverged or r.steps != SINUSOID_STEPS:
+                continue
+            aligned, d = delay_aligned_mse(r.angle, r.goal)
+            done.append((float(wrapped_mse(r.angle, r.goal)), aligned, d))
+        m = np.asarray(done, dtype=float).reshape(-1, 3)
+        out.append(
+            {
+                "alpha": float(alpha),
+                "omega": float(omega),
+                "trials": int(trials),
+                "completed": len(done),
+                "mse": finite_or_none(float(m[:, 0].mean())) if done else None,
+                "aligned_mse": finite_or_none(float(m[:, 1].mean())) if done else None,
+                "delay_steps": finite_or_none(float(m[:, 2].mean())) if done else None,
+            }
+        )
+    return out
+
+
+def lag_shape_markdown(result: dict[str, Any], reference: str = "efold-authors") -> str:
+    """:func:`lag_shape` rows of several policies (``{"policies": {spec: rows}}``) as one Markdown table: per cell the
+    MSE, the delay-aligned MSE and the delay; with ``reference`` among them, the aligned MSE over its MSE too."""
+    pols = result["policies"]
+    ref = pols.get(reference)
+    first = next(iter(pols.values()))
+    head = " | ".join(f"({c['alpha']:g}, {c['omega']:g}): MSE / aligned / delay" for c in first)
+    lines = [f"| policy | {head} | aligned / {reference}'s MSE per cell |", "|---|" + "---|" * (len(first) + 1)]
+    for spec, rows in pols.items():
+        cells = [
+            "-" if c["mse"] is None else f"{c['mse']:.4f} / {c['aligned_mse']:.4f} / {c['delay_steps']:+.1f}"
+            for c in rows
+        ]
+        ratio = "-"
+        if ref is not None:
+            ratio = " / ".join(
+                "-" if c["aligned_mse"] is None or r["mse"] is None else f"{c['aligned_mse'] / r['mse']:.2f}"
+                for c, r in zip(rows, ref)
+            )
+        lines.append(f"| {spec} | " + " | ".join(cells) + f" | {ratio} |")
+    return "\n".join(lines) + "\n"
 
 
 def motion_trial(policy: Any, name: str, seed: int, steps: int = 300) -> dict[str, Any]:

@@ -320,6 +320,31 @@ def _cmd_large_steps(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_lag_shape(args: argparse.Namespace) -> int:
+    from efold_lib.common import TEST_SEED, atomic_write
+    from efold_lib.evaluation.anticipation import lag_shape, lag_shape_markdown
+
+    trials = int_arg(args.trials, "--trials", 1)
+    specs = _policy_specs(args.policies)
+    data = {
+        "what": "Table II's MSE split into lag and shape: the MSE left after shifting the goal by the trial's delay",
+        "trials": trials,
+        "seed": TEST_SEED,
+        "policies": {label: lag_shape(pol, trials=trials) for label, pol in specs.items()},
+        "command": f"python -m efold_lib lag-shape --policies {' '.join(args.policies)} --trials {trials}",
+        "machine": machine_info(),
+    }
+    emit_json(data, args.json)
+    table = lag_shape_markdown(data)
+    if args.markdown:
+        try:
+            atomic_write(args.markdown, f"`{data['command']}`\n\n" + table)
+        except OSError as exc:
+            raise CliError(f"cannot write {args.markdown}: {exc.strerror or exc}") from None
+    print(table, end="", file=summary_stream(args.json))
+    return 0
+
+
 def _kept_arg(p: argparse.ArgumentParser) -> None:
     # "extend": --kept A B and --kept A --kept B both take A and B (the commands written in the results repeat it)
     p.add_argument(
@@ -487,3 +512,13 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
     s.add_argument("--markdown", default=None, help="also write the table here")
     s.set_defaults(func=_cmd_large_steps)
+
+    g = sub.add_parser(
+        "lag-shape",
+        help="Table II's MSE split into lag and shape (the MSE left after aligning the goal by the delay) -> JSON",
+    )
+    g.add_argument("--policies", nargs="+", required=True, help="policy names or paths, or the comparison's specs")
+    g.add_argument("--trials", default="20", help="trials per cell (default 20, the tables' seeds from 20000)")
+    g.add_argument("--json", default="-", metavar="OUT", help="output file, '-' for stdout (default)")
+    g.add_argument("--markdown", default=None, help="also write the table here")
+    g.set_defaults(func=_cmd_lag_shape)
