@@ -465,6 +465,40 @@ def test_the_error_gain_holds_a_goal_closer_and_leaves_the_autolead_measuring_th
     assert not r.dropped and 0.0 <= auto.lag.lag_s <= 0.4 and auto.lag.updates >= 3
 
 
+def test_the_delay_aligned_mse_removes_a_pure_delay_and_keeps_a_shape_error():
+    from efold_lib.evaluation.anticipation import delay_aligned_mse
+
+    t = np.arange(400)
+    goal = np.sin(0.1 * t)
+    aligned, d = delay_aligned_mse(np.sin(0.1 * (t - 3.5)), goal)
+    assert d == pytest.approx(3.5, abs=0.1) and aligned < 1e-4  # a delayed copy: nothing left after the shift
+    assert float(np.mean((np.sin(0.1 * (t - 3.5)) - goal) ** 2)) > 0.05
+    stroke = np.round(goal * 4) / 4  # a staircase: the same timing, a shape error the shift cannot remove
+    aligned, d = delay_aligned_mse(stroke, goal)
+    assert abs(d) < 0.5 and aligned == pytest.approx(float(np.mean((stroke - goal) ** 2)), rel=0.05)
+    wrapped = np.angle(np.exp(1j * (3.0 * np.sin(0.05 * t) + 1.0)))  # across the +-pi seam: read unwrapped
+    aligned, d = delay_aligned_mse(np.angle(np.exp(1j * (3.0 * np.sin(0.05 * (t - 2)) + 1.0))), wrapped)
+    assert d == pytest.approx(2.0, abs=0.1) and aligned < 1e-3
+    with pytest.raises(ValueError):
+        delay_aligned_mse(goal[:40], goal[:40])
+
+
+def test_lag_shape_repeats_the_sinusoid_protocols_mse_on_its_seeds():
+    from efold_lib.evaluation.anticipation import lag_shape, lag_shape_markdown
+    from efold_lib.evaluation.protocols import sinusoid_protocol
+
+    rows = lag_shape("best", trials=1, seed=20_000)
+    table = sinusoid_protocol("best", trials=1, seed=20_000, progress=False)
+    for row, cond in zip(rows, table.conditions):
+        assert (row["alpha"], row["omega"]) == (cond.alpha, cond.omega) and row["completed"] == cond.completed == 1
+        assert row["mse"] == pytest.approx(cond.mse["mean"], rel=1e-12)
+        assert 0 < row["aligned_mse"] <= row["mse"] and row["delay_steps"] > 0  # best trails on every cell
+    md = lag_shape_markdown({"policies": {"best": rows, "efold-authors": rows}})
+    ratios = " / ".join(f"{r['aligned_mse'] / r['mse']:.2f}" for r in rows)
+    assert md.splitlines()[2].startswith("| best | ") and md.splitlines()[2].endswith(f"| {ratios} |")
+    assert f"{rows[0]['mse']:.4f} / {rows[0]['aligned_mse']:.4f} / {rows[0]['delay_steps']:+.1f}" in md
+
+
 def test_every_rollout_protocol_starts_a_policys_episode():
     """A policy with a per-episode state hears of every reset: one ``start_episode()`` per trial or episode."""
     from efold_lib.evaluation.rollouts import rollout, sequential_validation, standard_episodes
