@@ -15,7 +15,8 @@ A policy is given by name or path, or as ``NAME+leadS``: policy ``NAME`` behind 
 the goal the policy sees; or as ``NAME+autolead``: the same predictor with the lead the safety layer's
 ``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
 Any of them may go on with ``+errK``: an error gain, the goal shown turned further by ``K`` times the block's wrapped
-error to the real goal, a proportional outer loop around the policy (:class:`LeadPolicy`). Any of them may end in
+error to the real goal, a proportional outer loop around the policy (:class:`LeadPolicy`); ``+errKmovingR`` scales
+that gain by ``min(1, |goal rate| / R)`` (R in rad/s), so it acts only while the goal moves. Any of them may end in
 ``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead and the gain, so the goal shown stays
 within ``R`` rad of the block on the side the goal went (``best+leash1.5``, ``best+autolead+leash1.5``,
 ``best+autolead+err1``).
@@ -67,7 +68,9 @@ class LeadPolicy:
     (``achieved_goal`` against ``desired_goal``): near the goal the policy is shown ``1 + err_gain`` times the real
     error, so a policy that stops correcting inside its reward threshold stops ``1 + err_gain`` times closer. The
     gain adds nothing past :data:`ERR_GAIN_REACH` rad between block and shown goal (and never pulls a led goal that
-    is farther back). Stateless: a proportional outer loop with no memory.
+    is farther back). Stateless: a proportional outer loop with no memory. ``err_moving > 0`` scales the gain by
+    ``min(1, |rate| / err_moving)`` with the goal's rate entry (rad/s): a held goal is shown as it is (no gain), a goal
+    moving at ``err_moving`` rad/s or faster gets all of it.
 
     ``leash > 0`` adds the safety layer's goal leash (``SafetyConfig.leash``) after the lead: the led goal is held to
     at most ``leash`` rad from the block's angle (``achieved_goal``), on the side the goal went. Both angles are
@@ -83,16 +86,17 @@ class LeadPolicy:
         name: str | None = None,
         leash: float = 0.0,
         err_gain: float = 0.0,
+        err_moving: float = 0.0,
     ) -> None:
-        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash, err_gain)):
+        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash, err_gain, err_moving)):
             raise ValueError(
-                "lead_s, max_lead, leash and err_gain must be finite and >= 0, "
-                f"got {lead_s!r}, {max_lead!r}, {leash!r}, {err_gain!r}"
+                "lead_s, max_lead, leash, err_gain and err_moving must be finite and >= 0, "
+                f"got {lead_s!r}, {max_lead!r}, {leash!r}, {err_gain!r}, {err_moving!r}"
             )
         self.policy = resolve_policy(policy)
         self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
-        self.err_gain = float(err_gain)
-        suffix = (f"+err{err_gain:g}" if err_gain > 0 else "") + (f"+leash{leash:g}" if leash > 0 else "")
+        self.err_gain, self.err_moving = float(err_gain), float(err_moving)
+        suffix = _gain_suffix(err_gain, err_moving) + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
         self._goal_u, self._block_u = Unwrapper(), Unwrapper()  # the leash's goal and block angles, unwrapped
         self._sent_u: float | None = None  # the last goal shown (unwrapped rad), for its rate while leashed
@@ -127,19 +131,23 @@ class LeadPolicy:
         shown, turn = led.copy(), 0.0
         if self.err_gain > 0:
             block = quat_yaw(np.asarray(obs["achieved_goal"], dtype=np.float64)[..., 3:7])
-            turn = self.gain_turn(quat_yaw(goal[..., 3:7]), lead, block)
+            turn = self.gain_turn(quat_yaw(goal[..., 3:7]), lead, block, goal[..., 7])
             shown[..., 3:7] = turn_about_z(led[..., 3:7], turn)
         if self.leash > 0:
             self._leash(obs, goal, shown, lead + turn)
         return led, shown
 
-    def gain_turn(self, goal_yaw: Any, lead: Any, block_yaw: Any) -> Any:
+    def gain_turn(self, goal_yaw: Any, lead: Any, block_yaw: Any, rate: Any = 0.0) -> Any:
         """How far (rad) the error gain turns the led goal: ``err_gain`` times the block's wrapped error to the real
-        goal, held so the shown goal stays within :data:`ERR_GAIN_REACH` of the block (a led goal already farther is
-        left where it is). Vectorised over the angles (rad)."""
+        goal (with ``err_moving``, times ``min(1, |rate| / err_moving)``, the goal's rate in rad/s), held so the shown
+        goal stays within :data:`ERR_GAIN_REACH` of the block (a led goal already farther is left where it is).
+        Vectorised over the angles (rad)."""
         err = wrap_angle(np.asarray(goal_yaw, dtype=np.float64) - block_yaw)
         led = err + lead  # the led goal's offset from the block (the lead is at most MAX_LEAD, so no second wrap)
-        want = led + self.err_gain * err
+        gain = self.err_gain
+        if self.err_moving > 0:
+            gain = gain * np.minimum(1.0, np.abs(np.asarray(rate, dtype=np.float64)) / self.err_moving)
+        want = led + gain * err
         held = np.clip(want, -ERR_GAIN_REACH, ERR_GAIN_REACH)
         return np.where(np.abs(led) >= ERR_GAIN_REACH, 0.0, held - led)
 
@@ -175,10 +183,11 @@ class AutoLeadPolicy(LeadPolicy):
         name: str | None = None,
         leash: float = 0.0,
         err_gain: float = 0.0,
+        err_moving: float = 0.0,
     ) -> None:
         self.lag = LagEstimator(initial_s=initial_s)
-        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, err_gain=err_gain)
-        suffix = (f"+err{err_gain:g}" if err_gain > 0 else "") + (f"+leash{leash:g}" if leash > 0 else "")
+        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, err_gain=err_gain, err_moving=err_moving)
+        suffix = _gain_suffix(err_gain, err_moving) + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{suffix}"
 
     @property
@@ -201,31 +210,39 @@ class AutoLeadPolicy(LeadPolicy):
         return self.policy.act({**obs, "desired_goal": shown})
 
 
+def _gain_suffix(err_gain: float, err_moving: float) -> str:
+    """The spec's error-gain part: ``+errK``, ``+errKmovingR`` or nothing."""
+    if err_gain <= 0:
+        return ""
+    return f"+err{err_gain:g}" + (f"moving{err_moving:g}" if err_moving > 0 else "")
+
+
 def policy_from_spec(spec: Any) -> Any:
-    """A policy object from a name, a path, an object, or a spec ``NAME[+leadS|+autolead][+errK][+leashR]``:
+    """A policy object from a name, a path, an object, or a spec ``NAME[+leadS|+autolead][+errK[movingR]][+leashR]``:
     ``+leadS`` and ``+autolead`` the lead predictor (:class:`LeadPolicy`, :class:`AutoLeadPolicy`), ``+errK`` the
-    error gain after the lead, ``+leashR`` the goal leash after both."""
+    error gain after the lead (``movingR``: only while the goal moves, full from ``R`` rad/s), ``+leashR`` the goal
+    leash after both."""
     if not isinstance(spec, str):
         return resolve_policy(spec)
-    base, leash, gain = spec, 0.0, 0.0
+    base, leash, gain, moving = spec, 0.0, 0.0, 0.0
     m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", base)
     if m:
         base, leash = m.group(1), float(m.group(2))
         if leash <= 0:
             raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
-    m = re.fullmatch(r"(.+)\+err([0-9]+(?:\.[0-9]*)?)", base)
+    m = re.fullmatch(r"(.+)\+err([0-9]+(?:\.[0-9]*)?)(?:moving([0-9]+(?:\.[0-9]*)?))?", base)
     if m:
-        base, gain = m.group(1), float(m.group(2))
-        if gain <= 0:
-            raise ValueError(f"an error gain must be > 0, got {spec!r}")
+        base, gain, moving = m.group(1), float(m.group(2)), float(m.group(3) or 0.0)
+        if gain <= 0 or (m.group(3) is not None and moving <= 0):
+            raise ValueError(f"an error gain and its moving rate must be > 0, got {spec!r}")
     m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
     if m:
-        return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain)
+        return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain, err_moving=moving)
     m = re.fullmatch(r"(.+)\+autolead", base)
     if m:
-        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain)
+        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain, err_moving=moving)
     if leash > 0 or gain > 0:
-        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain)
+        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain, err_moving=moving)
     return resolve_policy(spec)
 
 
