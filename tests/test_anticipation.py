@@ -437,8 +437,13 @@ def test_the_error_gain_shows_a_multiple_of_the_error_near_the_goal_and_nothing_
     only = policy_from_spec("best+err0.5")
     assert type(only) is LeadPolicy and (only.lead_s, only.err_gain, only.leash) == (0.0, 0.5, 0.0)
     assert policy_from_spec("best+lead0.2+err2").err_gain == 2.0
-    with pytest.raises(ValueError, match="error gain"):
-        policy_from_spec("best+err0")
+    moving = policy_from_spec("best+autolead+err1moving0.5+leash1.5")
+    assert (moving.err_gain, moving.err_moving, moving.leash) == (1.0, 0.5, 1.5)
+    # only while the goal moves: none on a held goal, in proportion below 0.5 rad/s, all of it above
+    np.testing.assert_allclose(moving.gain_turn(0.3, 0.0, 0.0, np.array([0.0, 0.25, -0.5, 3.0])), [0, 0.15, 0.3, 0.3])
+    for bad in ("best+err0", "best+err1moving0"):
+        with pytest.raises(ValueError, match="error gain"):
+            policy_from_spec(bad)
     with pytest.raises(ValueError, match="err_gain"):
         LeadPolicy("best", 0.0, err_gain=float("nan"))
 
@@ -460,6 +465,10 @@ def test_the_error_gain_holds_a_goal_closer_and_leaves_the_autolead_measuring_th
             assert not r.dropped
             errs[key].append(float(np.mean(np.abs(wrap_angle(r.angle[60:] - r.goal[60:])))))
     assert np.mean(errs["gained"]) < np.mean(errs["plain"])
+    # gated on the goal's motion: on a held goal (rate 0 until the step's one-step spike) it is the plain policy
+    moving = policy_from_spec("best+err1moving0.5")
+    a, b = (rollout(p, Step(10, 0.6), 30, seed=0) for p in (plain, moving))
+    assert np.array_equal(a.actions[:10], b.actions[:10]) and not np.array_equal(a.actions, b.actions)
     auto = policy_from_spec("best+autolead+err1")
     r = rollout(auto, Sinusoid(1.0, 0.05), 300, seed=3)
     assert not r.dropped and 0.0 <= auto.lag.lag_s <= 0.4 and auto.lag.updates >= 3
