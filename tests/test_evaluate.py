@@ -342,6 +342,14 @@ def test_screen_policies_runs_both_protocols_on_the_screen_seeds(authors, capsys
     )
     out = json.loads(capsys.readouterr().out)
     assert out["reference"] is None and out["candidates"][0]["step"]["drops"] >= 0 and "machine" in out
+    # the comparison's specs screen as themselves, on the same seeds as the wrapper run by hand
+    argv = ["evaluate", "--screen", "best+err1moving0.5", "--reference", "none", "--sinusoid-trials", "1"]
+    assert main([*argv, "--step-trials", "1", "--no-progress"]) == 0
+    row = json.loads(capsys.readouterr().out)["candidates"][0]
+    from efold_lib.evaluation.anticipation import policy_from_spec
+
+    by_hand = ev.step_protocol(policy_from_spec("best+err1moving0.5"), trials=1, seed=ev.SCREEN_SEED, progress=False)
+    assert row["policy"] == "best+err1moving0.5" and row["step"]["tst_steps"] == by_hand.tst_steps["mean"]
 
 
 @pytest.mark.parametrize(
@@ -349,6 +357,7 @@ def test_screen_policies_runs_both_protocols_on_the_screen_seeds(authors, capsys
     [
         (["evaluate", "--screen", "zero", "--trials", "3"], "--sinusoid-trials"),
         (["evaluate", "--screen", "zero", "/no/such/policy"], "unknown policy"),
+        (["evaluate", "--screen", "best+err0"], "error gain"),
         (["evaluate", "--screen", "zero", "--step-trials", "0"], "--step-trials"),
         (["evaluate", "--policy", "zero", "--reference", "zero"], "--reference goes with --screen"),
         (["evaluate", "--rank", "zero", "/no/such/policy"], "unknown policy"),

@@ -113,10 +113,15 @@ def _cmd_screen(args: argparse.Namespace) -> int:
     sin_n = int_arg(args.sinusoid_trials, "--sinusoid-trials", 1)
     step_n = int_arg(args.step_trials, "--step-trials", 1)
     reference = None if args.reference in ("none", "") else (args.reference or "efold-authors")
-    for spec in [*args.screen, *([reference] if reference else [])]:
-        load_policy_arg(spec)
+    if reference:
+        load_policy_arg(reference)
+    from efold_lib.evaluation.anticipation import LeadPolicy
+
+    # the comparison's specs (best+autolead, ...) as their objects, named by the spec; names and paths as given, so
+    # a screen's labels stay the paths that --rank and ship-selected read
+    candidates = [p if isinstance(p, LeadPolicy) else s for s, p in _policy_specs(args.screen).items()]
     data = screen_policies(
-        args.screen,
+        candidates,
         reference=reference,
         sinusoid_trials=sin_n,
         step_trials=step_n,
@@ -387,7 +392,8 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         "--screen",
         nargs="+",
         metavar="POLICY",
-        help="screen several policies against the targets' gate (sinusoid and step trials, seed "
+        help="screen several policies or comparison specs (NAME+autolead+err1, ...) against the targets' gate "
+        "(sinusoid and step trials, seed "
         f"{SCREEN_SEED} by default, MSE and |latency| against --reference); see screen_policies",
     )
     p.add_argument(
