@@ -16,7 +16,9 @@ the goal the policy sees; or as ``NAME+autolead``: the same predictor with the l
 ``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
 Any of them may go on with ``+errK``: an error gain, the goal shown turned further by ``K`` times the block's wrapped
 error to the real goal, a proportional outer loop around the policy (:class:`LeadPolicy`); ``+errKmovingR`` scales
-that gain by ``min(1, |goal rate| / R)`` (R in rad/s), so it acts only while the goal moves. Any of them may end in
+that gain by ``min(1, |goal rate| / R)`` (R in rad/s), so it acts only while the goal moves, and
+``+errKmovingRtoM`` gives no gain above ``M`` rad/s either (a jump's rate spike, faster than any goal the
+teleoperation layer lets through). Any of them may end in
 ``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead and the gain, so the goal shown stays
 within ``R`` rad of the block on the side the goal went (``best+leash1.5``, ``best+autolead+leash1.5``,
 ``best+autolead+err1``).
@@ -70,7 +72,8 @@ class LeadPolicy:
     gain adds nothing past :data:`ERR_GAIN_REACH` rad between block and shown goal (and never pulls a led goal that
     is farther back). Stateless: a proportional outer loop with no memory. ``err_moving > 0`` scales the gain by
     ``min(1, |rate| / err_moving)`` with the goal's rate entry (rad/s): a held goal is shown as it is (no gain), a goal
-    moving at ``err_moving`` rad/s or faster gets all of it.
+    moving at ``err_moving`` rad/s or faster gets all of it; ``err_moving_max > 0`` gives no gain above that rate
+    (rad/s), so a jump (a step's one-step rate spike) is shown as it is too.
 
     ``leash > 0`` adds the safety layer's goal leash (``SafetyConfig.leash``) after the lead: the led goal is held to
     at most ``leash`` rad from the block's angle (``achieved_goal``), on the side the goal went. Both angles are
@@ -87,16 +90,18 @@ class LeadPolicy:
         leash: float = 0.0,
         err_gain: float = 0.0,
         err_moving: float = 0.0,
+        err_moving_max: float = 0.0,
     ) -> None:
-        if not all(math.isfinite(v) and v >= 0 for v in (lead_s, max_lead, leash, err_gain, err_moving)):
+        values = (lead_s, max_lead, leash, err_gain, err_moving, err_moving_max)
+        if not all(math.isfinite(v) and v >= 0 for v in values):
             raise ValueError(
-                "lead_s, max_lead, leash, err_gain and err_moving must be finite and >= 0, "
-                f"got {lead_s!r}, {max_lead!r}, {leash!r}, {err_gain!r}, {err_moving!r}"
+                "lead_s, max_lead, leash, err_gain, err_moving and err_moving_max must be finite and >= 0, "
+                f"got {values!r}"
             )
         self.policy = resolve_policy(policy)
         self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
-        self.err_gain, self.err_moving = float(err_gain), float(err_moving)
-        suffix = _gain_suffix(err_gain, err_moving) + (f"+leash{leash:g}" if leash > 0 else "")
+        self.err_gain, self.err_moving, self.err_moving_max = float(err_gain), float(err_moving), float(err_moving_max)
+        suffix = _gain_suffix(err_gain, err_moving, err_moving_max) + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
         self._goal_u, self._block_u = Unwrapper(), Unwrapper()  # the leash's goal and block angles, unwrapped
         self._sent_u: float | None = None  # the last goal shown (unwrapped rad), for its rate while leashed
@@ -147,6 +152,8 @@ class LeadPolicy:
         gain = self.err_gain
         if self.err_moving > 0:
             gain = gain * np.minimum(1.0, np.abs(np.asarray(rate, dtype=np.float64)) / self.err_moving)
+        if self.err_moving_max > 0:
+            gain = np.where(np.abs(np.asarray(rate, dtype=np.float64)) > self.err_moving_max, 0.0, gain)
         want = led + gain * err
         held = np.clip(want, -ERR_GAIN_REACH, ERR_GAIN_REACH)
         return np.where(np.abs(led) >= ERR_GAIN_REACH, 0.0, held - led)
@@ -184,10 +191,12 @@ class AutoLeadPolicy(LeadPolicy):
         leash: float = 0.0,
         err_gain: float = 0.0,
         err_moving: float = 0.0,
+        err_moving_max: float = 0.0,
     ) -> None:
         self.lag = LagEstimator(initial_s=initial_s)
-        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, err_gain=err_gain, err_moving=err_moving)
-        suffix = _gain_suffix(err_gain, err_moving) + (f"+leash{leash:g}" if leash > 0 else "")
+        gains = {"err_gain": err_gain, "err_moving": err_moving, "err_moving_max": err_moving_max}
+        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, **gains)
+        suffix = _gain_suffix(err_gain, err_moving, err_moving_max) + (f"+leash{leash:g}" if leash > 0 else "")
         self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{suffix}"
 
     @property
@@ -210,39 +219,44 @@ class AutoLeadPolicy(LeadPolicy):
         return self.policy.act({**obs, "desired_goal": shown})
 
 
-def _gain_suffix(err_gain: float, err_moving: float) -> str:
-    """The spec's error-gain part: ``+errK``, ``+errKmovingR`` or nothing."""
+def _gain_suffix(err_gain: float, err_moving: float, err_moving_max: float = 0.0) -> str:
+    """The spec's error-gain part: ``+errK``, ``+errKmovingR``, ``+errKmovingRtoM`` or nothing."""
     if err_gain <= 0:
         return ""
-    return f"+err{err_gain:g}" + (f"moving{err_moving:g}" if err_moving > 0 else "")
+    tail = f"moving{err_moving:g}" + (f"to{err_moving_max:g}" if err_moving_max > 0 else "") if err_moving > 0 else ""
+    return f"+err{err_gain:g}{tail}"
 
 
 def policy_from_spec(spec: Any) -> Any:
-    """A policy object from a name, a path, an object, or a spec ``NAME[+leadS|+autolead][+errK[movingR]][+leashR]``:
-    ``+leadS`` and ``+autolead`` the lead predictor (:class:`LeadPolicy`, :class:`AutoLeadPolicy`), ``+errK`` the
-    error gain after the lead (``movingR``: only while the goal moves, full from ``R`` rad/s), ``+leashR`` the goal
-    leash after both."""
+    """A policy object from a name, a path, an object, or a spec
+    ``NAME[+leadS|+autolead][+errK[movingR[toM]]][+leashR]``: ``+leadS`` and ``+autolead`` the lead predictor
+    (:class:`LeadPolicy`, :class:`AutoLeadPolicy`), ``+errK`` the error gain after the lead (``movingR``: only while
+    the goal moves, full from ``R`` rad/s; ``toM``: none above ``M`` rad/s), ``+leashR`` the goal leash after both."""
     if not isinstance(spec, str):
         return resolve_policy(spec)
-    base, leash, gain, moving = spec, 0.0, 0.0, 0.0
+    base, leash, gain, moving, top = spec, 0.0, 0.0, 0.0, 0.0
     m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", base)
     if m:
         base, leash = m.group(1), float(m.group(2))
         if leash <= 0:
             raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
-    m = re.fullmatch(r"(.+)\+err([0-9]+(?:\.[0-9]*)?)(?:moving([0-9]+(?:\.[0-9]*)?))?", base)
+    num = r"([0-9]+(?:\.[0-9]*)?)"
+    m = re.fullmatch(rf"(.+)\+err{num}(?:moving{num}(?:to{num})?)?", base)
     if m:
-        base, gain, moving = m.group(1), float(m.group(2)), float(m.group(3) or 0.0)
-        if gain <= 0 or (m.group(3) is not None and moving <= 0):
-            raise ValueError(f"an error gain and its moving rate must be > 0, got {spec!r}")
+        base, gain = m.group(1), float(m.group(2))
+        moving, top = float(m.group(3) or 0.0), float(m.group(4) or 0.0)
+        if gain <= 0 or (m.group(3) is not None and moving <= 0) or (m.group(4) is not None and top <= moving):
+            raise ValueError(f"an error gain and its moving rate must be > 0 (and its top above it), got {spec!r}")
     m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
     if m:
-        return LeadPolicy(m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain, err_moving=moving)
+        return LeadPolicy(
+            m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top
+        )
     m = re.fullmatch(r"(.+)\+autolead", base)
     if m:
-        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain, err_moving=moving)
+        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top)
     if leash > 0 or gain > 0:
-        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain, err_moving=moving)
+        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top)
     return resolve_policy(spec)
 
 
