@@ -441,7 +441,11 @@ def test_the_error_gain_shows_a_multiple_of_the_error_near_the_goal_and_nothing_
     assert (moving.err_gain, moving.err_moving, moving.leash) == (1.0, 0.5, 1.5)
     # only while the goal moves: none on a held goal, in proportion below 0.5 rad/s, all of it above
     np.testing.assert_allclose(moving.gain_turn(0.3, 0.0, 0.0, np.array([0.0, 0.25, -0.5, 3.0])), [0, 0.15, 0.3, 0.3])
-    for bad in ("best+err0", "best+err1moving0"):
+    capped = policy_from_spec("best+err1moving0.5to3")
+    assert capped.name == "best+err1moving0.5to3" and (capped.err_moving, capped.err_moving_max) == (0.5, 3.0)
+    rates = np.array([0.25, 3.0, 3.1, 25.0])  # a jump's rate spike (25 rad/s for 1 rad in a step): no gain either
+    np.testing.assert_allclose(capped.gain_turn(0.3, 0.0, 0.0, rates), [0.15, 0.3, 0.0, 0.0])
+    for bad in ("best+err0", "best+err1moving0", "best+err1moving0.5to0.5"):
         with pytest.raises(ValueError, match="error gain"):
             policy_from_spec(bad)
     with pytest.raises(ValueError, match="err_gain"):
@@ -469,6 +473,8 @@ def test_the_error_gain_holds_a_goal_closer_and_leaves_the_autolead_measuring_th
     moving = policy_from_spec("best+err1moving0.5")
     a, b = (rollout(p, Step(10, 0.6), 30, seed=0) for p in (plain, moving))
     assert np.array_equal(a.actions[:10], b.actions[:10]) and not np.array_equal(a.actions, b.actions)
+    capped = policy_from_spec("best+err1moving0.5to3")  # and not on the jump's spike: the plain policy throughout
+    assert np.array_equal(a.actions, rollout(capped, Step(10, 0.6), 30, seed=0).actions)
     auto = policy_from_spec("best+autolead+err1")
     r = rollout(auto, Sinusoid(1.0, 0.05), 300, seed=3)
     assert not r.dropped and 0.0 <= auto.lag.lag_s <= 0.4 and auto.lag.updates >= 3
