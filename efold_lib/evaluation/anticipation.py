@@ -16,12 +16,11 @@ the goal the policy sees; or as ``NAME+autolead``: the same predictor with the l
 ``auto_lead`` sets, the hand's lag behind the goal shown, estimated online in each trial (:class:`AutoLeadPolicy`).
 Any of them may go on with ``+errK``: an error gain, the goal shown turned further by ``K`` times the block's wrapped
 error to the real goal, a proportional outer loop around the policy (:class:`LeadPolicy`); ``+errKmovingR`` scales
-that gain by ``min(1, |goal rate| / R)`` (R in rad/s), so it acts only while the goal moves, and
-``+errKmovingRtoM`` gives no gain above ``M`` rad/s either (a jump's rate spike, faster than any goal the
-teleoperation layer lets through). Any of them may end in
-``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead and the gain, so the goal shown stays
-within ``R`` rad of the block on the side the goal went (``best+leash1.5``, ``best+autolead+leash1.5``,
-``best+autolead+err1``).
+that gain by ``min(1, |goal rate| / R)`` (R in rad/s), so it acts only while the goal moves, and ``+errKmovingRtoM``
+gives no gain above ``M`` rad/s either (a jump's rate spike, faster than any goal the teleoperation layer lets
+through). Any of them may end in ``+leashR``: the safety layer's goal leash of ``R`` rad applied after the lead and
+the gain, so the goal shown stays within ``R`` rad of the block on the side the goal went (``best+leash1.5``,
+``best+autolead+leash1.5``, ``best+autolead+err0.5moving0.5to3``).
 """
 
 from __future__ import annotations
@@ -223,8 +222,12 @@ def _gain_suffix(err_gain: float, err_moving: float, err_moving_max: float = 0.0
     """The spec's error-gain part: ``+errK``, ``+errKmovingR``, ``+errKmovingRtoM`` or nothing."""
     if err_gain <= 0:
         return ""
-    tail = f"moving{err_moving:g}" + (f"to{err_moving_max:g}" if err_moving_max > 0 else "") if err_moving > 0 else ""
-    return f"+err{err_gain:g}{tail}"
+    out = f"+err{err_gain:g}"
+    if err_moving > 0:
+        out += f"moving{err_moving:g}"
+        if err_moving_max > 0:
+            out += f"to{err_moving_max:g}"
+    return out
 
 
 def policy_from_spec(spec: Any) -> Any:
