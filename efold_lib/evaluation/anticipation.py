@@ -100,11 +100,19 @@ class LeadPolicy:
         self.policy = resolve_policy(policy)
         self._lead_s, self.max_lead, self.leash = float(lead_s), float(max_lead), float(leash)
         self.err_gain, self.err_moving, self.err_moving_max = float(err_gain), float(err_moving), float(err_moving_max)
-        suffix = _gain_suffix(err_gain, err_moving, err_moving_max) + (f"+leash{leash:g}" if leash > 0 else "")
-        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{suffix}"
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+lead{lead_s:g}{self._spec_tail()}"
         self._goal_u, self._block_u = Unwrapper(), Unwrapper()  # the leash's goal and block angles, unwrapped
         self._sent_u: float | None = None  # the last goal shown (unwrapped rad), for its rate while leashed
         self.leashed_steps = 0  # steps of this episode in which the leash held the goal back
+
+    def _spec_tail(self) -> str:
+        """The spec's part after the lead: ``+errK[movingR[toM]]`` and ``+leashR``, each where it is on."""
+        tail = ""
+        if self.err_gain > 0:
+            tail = f"+err{self.err_gain:g}"
+            if self.err_moving > 0:
+                tail += f"moving{self.err_moving:g}" + (f"to{self.err_moving_max:g}" if self.err_moving_max > 0 else "")
+        return tail + (f"+leash{self.leash:g}" if self.leash > 0 else "")
 
     def start_episode(self) -> None:
         """A new episode: the leash's unwrapped angles start again."""
@@ -148,11 +156,11 @@ class LeadPolicy:
         Vectorised over the angles (rad)."""
         err = wrap_angle(np.asarray(goal_yaw, dtype=np.float64) - block_yaw)
         led = err + lead  # the led goal's offset from the block (the lead is at most MAX_LEAD, so no second wrap)
-        gain = self.err_gain
+        gain, speed = self.err_gain, np.abs(np.asarray(rate, dtype=np.float64))
         if self.err_moving > 0:
-            gain = gain * np.minimum(1.0, np.abs(np.asarray(rate, dtype=np.float64)) / self.err_moving)
+            gain = gain * np.minimum(1.0, speed / self.err_moving)
         if self.err_moving_max > 0:
-            gain = np.where(np.abs(np.asarray(rate, dtype=np.float64)) > self.err_moving_max, 0.0, gain)
+            gain = np.where(speed > self.err_moving_max, 0.0, gain)
         want = led + gain * err
         held = np.clip(want, -ERR_GAIN_REACH, ERR_GAIN_REACH)
         return np.where(np.abs(led) >= ERR_GAIN_REACH, 0.0, held - led)
@@ -188,15 +196,11 @@ class AutoLeadPolicy(LeadPolicy):
         max_lead: float = MAX_LEAD,
         name: str | None = None,
         leash: float = 0.0,
-        err_gain: float = 0.0,
-        err_moving: float = 0.0,
-        err_moving_max: float = 0.0,
+        **err: float,
     ) -> None:
         self.lag = LagEstimator(initial_s=initial_s)
-        gains = {"err_gain": err_gain, "err_moving": err_moving, "err_moving_max": err_moving_max}
-        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, **gains)
-        suffix = _gain_suffix(err_gain, err_moving, err_moving_max) + (f"+leash{leash:g}" if leash > 0 else "")
-        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{suffix}"
+        super().__init__(policy, initial_s, max_lead, name=name, leash=leash, **err)  # err: the error gain's settings
+        self.name = name or f"{getattr(self.policy, 'name', 'policy')}+autolead{self._spec_tail()}"
 
     @property
     def lead_s(self) -> float:
@@ -218,18 +222,6 @@ class AutoLeadPolicy(LeadPolicy):
         return self.policy.act({**obs, "desired_goal": shown})
 
 
-def _gain_suffix(err_gain: float, err_moving: float, err_moving_max: float = 0.0) -> str:
-    """The spec's error-gain part: ``+errK``, ``+errKmovingR``, ``+errKmovingRtoM`` or nothing."""
-    if err_gain <= 0:
-        return ""
-    out = f"+err{err_gain:g}"
-    if err_moving > 0:
-        out += f"moving{err_moving:g}"
-        if err_moving_max > 0:
-            out += f"to{err_moving_max:g}"
-    return out
-
-
 def policy_from_spec(spec: Any) -> Any:
     """A policy object from a name, a path, an object, or a spec
     ``NAME[+leadS|+autolead][+errK[movingR[toM]]][+leashR]``: ``+leadS`` and ``+autolead`` the lead predictor
@@ -237,29 +229,28 @@ def policy_from_spec(spec: Any) -> Any:
     the goal moves, full from ``R`` rad/s; ``toM``: none above ``M`` rad/s), ``+leashR`` the goal leash after both."""
     if not isinstance(spec, str):
         return resolve_policy(spec)
-    base, leash, gain, moving, top = spec, 0.0, 0.0, 0.0, 0.0
-    m = re.fullmatch(r"(.+)\+leash([0-9]+(?:\.[0-9]*)?)", base)
-    if m:
-        base, leash = m.group(1), float(m.group(2))
-        if leash <= 0:
-            raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
+    base, shown = spec, {"leash": 0.0, "err_gain": 0.0, "err_moving": 0.0, "err_moving_max": 0.0}
     num = r"([0-9]+(?:\.[0-9]*)?)"
+    m = re.fullmatch(rf"(.+)\+leash{num}", base)
+    if m:
+        base, shown["leash"] = m.group(1), float(m.group(2))
+        if shown["leash"] <= 0:
+            raise ValueError(f"a leash must be > 0 rad, got {spec!r}")
     m = re.fullmatch(rf"(.+)\+err{num}(?:moving{num}(?:to{num})?)?", base)
     if m:
-        base, gain = m.group(1), float(m.group(2))
-        moving, top = float(m.group(3) or 0.0), float(m.group(4) or 0.0)
+        base = m.group(1)
+        gain, moving, top = (float(g or 0.0) for g in m.group(2, 3, 4))
         if gain <= 0 or (m.group(3) is not None and moving <= 0) or (m.group(4) is not None and top <= moving):
             raise ValueError(f"an error gain and its moving rate must be > 0 (and its top above it), got {spec!r}")
+        shown.update(err_gain=gain, err_moving=moving, err_moving_max=top)
     m = re.fullmatch(r"(.+)\+lead([0-9.]+)", base)
     if m:
-        return LeadPolicy(
-            m.group(1), float(m.group(2)), name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top
-        )
+        return LeadPolicy(m.group(1), float(m.group(2)), name=spec, **shown)
     m = re.fullmatch(r"(.+)\+autolead", base)
     if m:
-        return AutoLeadPolicy(m.group(1), name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top)
-    if leash > 0 or gain > 0:
-        return LeadPolicy(base, 0.0, name=spec, leash=leash, err_gain=gain, err_moving=moving, err_moving_max=top)
+        return AutoLeadPolicy(m.group(1), name=spec, **shown)
+    if shown["leash"] > 0 or shown["err_gain"] > 0:
+        return LeadPolicy(base, 0.0, name=spec, **shown)
     return resolve_policy(spec)
 
 
