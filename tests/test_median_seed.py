@@ -149,3 +149,23 @@ def test_the_seed_spread_reports_mean_and_range_never_one_seed():
     )
     with pytest.raises(ValueError, match="at least two"):
         seed_spread({"best": results["best"]})
+
+
+def test_the_readmes_seed_spread_is_the_committed_results_spread():
+    """The README's `best` across seeds paragraph quotes the spread of the committed per-seed results, every
+    shipped `best-seed<S>` included."""
+    from efold_lib.evaluation.reporting import load_results, seed_spread
+    from efold_lib.paths import POLICIES_DIR, REPO_DIR
+
+    names = ["best"] + sorted(p.name for p in POLICIES_DIR.iterdir() if p.name.startswith("best-seed"))
+    results = load_results(policies=names)
+    assert list(results) == names and len(names) >= 5
+    spread = seed_spread(results)
+    readme = (REPO_DIR / "README.md").read_text(encoding="utf-8")
+    para = readme[readme.index("**`best` across seeds**") :].split("\n\n")[0].replace("\n", " ")
+    v, s = spread["validation success@0.1"], spread["standard success@0.1"]
+    assert f"validation {v['mean']:.2f} ({v['min']:.2f}-{v['max']:.2f})" in para
+    assert f"standard success {s['mean']:.2f} ({s['min']:.2f}-{s['max']:.2f})" in para
+    for cell in ("(0.5, 0.1)", "(0.5, 0.05)", "(1, 0.1)", "(1, 0.05)"):
+        m = spread[f"Table II MSE {cell}"]
+        assert f"{m['mean']:.4f} ({m['min']:.4f}-{m['max']:.4f})" in para, cell
