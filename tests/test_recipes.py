@@ -260,9 +260,10 @@ def test_efold_best_jumps_is_bests_last_stage_plus_jumping_held_goals():
 def test_efold_best_tight_is_the_jump_control_with_half_the_success_edge():
     """The tight-edge A/B's recipe is `efold-best-jumps --jump-fraction 0` (its control, already trained) with the
     sparse reward's success edge halved, and nothing else changed."""
-    tight = dataclasses.asdict(recipes.config(recipes.load_recipe("efold-best-tight"), 1, 1, None))
+    tight_cfg = recipes.config(recipes.load_recipe("efold-best-tight"), 1, 1, None)
+    tight = dataclasses.asdict(tight_cfg)
     control = dataclasses.asdict(recipes.config(recipes.load_recipe("efold-best-jumps"), 1, 1, {"jump_fraction": 0.0}))
     differ = {k for k in tight if tight[k] != control[k]} - {"recipe", "overrides"}
     assert differ == {"sparse_threshold"}
     assert tight["sparse_threshold"] == 0.025 and control["sparse_threshold"] == 0.05
-    assert run_name(recipes.config(recipes.load_recipe("efold-best-tight"), 1, 1, None)) == "efold-best-tight-seed1"
+    assert run_name(tight_cfg) == "efold-best-tight-seed1"
