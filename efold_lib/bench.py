@@ -397,7 +397,23 @@ def ratios(results: dict[str, Any]) -> dict[str, float]:
         if "train_cpu_s" in base:
             out[f"profile_{p}_train_core_s_vs_eager"] = prof["train_cpu_s"] / base["train_cpu_s"]
             out[f"profile_{p}_epoch_core_s_vs_eager"] = prof["epoch_cpu_s"] / base["epoch_cpu_s"]
+            if "parts" in prof and "parts" in base:
+                out[f"profile_{p}_recipe_epoch_core_s_vs_eager"] = recipe_epoch_cpu_s(prof) / recipe_epoch_cpu_s(base)
     return out
+
+
+RECIPE_EVAL_EVERY = 2
+"""Every recipe file validates every second epoch (``eval_every = 2``), so a campaign's mean epoch pays half a
+validation."""
+
+
+def recipe_epoch_cpu_s(profile: dict[str, Any], eval_every: int = RECIPE_EVAL_EVERY) -> float:
+    """The mean core-seconds of one epoch of a :func:`efold_lib.profiling.profile_epoch` result when the run
+    validates every ``eval_every``-th epoch: the training, the checkpoint, and ``1 / eval_every`` of the validation."""
+    if not (isinstance(eval_every, int) and eval_every >= 1):
+        raise ValueError(f"eval_every must be an int >= 1, got {eval_every!r}")
+    parts = profile["parts"]
+    return float(profile["train_cpu_s"]) + parts["validation"]["cpu_s"] / eval_every + parts["checkpoint"]["cpu_s"]
 
 
 def bench_markdown(res: dict[str, Any]) -> str:
@@ -503,6 +519,11 @@ def bench_markdown(res: dict[str, Any]) -> str:
                 f"; core-s vs eager: training {rt[f'profile_{p}_train_core_s_vs_eager']:.2f}x, validated epoch "
                 f"{rt[f'profile_{p}_epoch_core_s_vs_eager']:.2f}x"
             )
+            if f"profile_{p}_recipe_epoch_core_s_vs_eager" in rt:
+                text += (
+                    f", mean epoch with the recipes' validation every {RECIPE_EVAL_EVERY} epochs "
+                    f"{rt[f'profile_{p}_recipe_epoch_core_s_vs_eager']:.2f}x"
+                )
         if x.get("overlapped_validation_s"):
             text += (
                 f"; validation overlapped in the second process, done {x['overlapped_validation_s']:.1f} s "

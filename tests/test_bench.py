@@ -184,3 +184,29 @@ def test_the_learner_budget_is_what_the_target_leaves_for_the_gradient_steps():
     assert none_left["budget_s"] == pytest.approx(-10.0) and none_left["budget_ms_per_step"] == 0.0
     with pytest.raises(ValueError, match="target"):
         learner_budget(base, fast, target=float("nan"))
+
+
+def test_the_recipe_epoch_pays_the_validation_once_per_eval_every_epochs():
+    from efold_lib import recipes
+    from efold_lib.bench import RECIPE_EVAL_EVERY, ratios, recipe_epoch_cpu_s
+
+    def prof(train: float, val: float) -> dict:
+        parts = {"validation": {"cpu_s": val}, "checkpoint": {"cpu_s": 1.0}}
+        return {
+            "train_s": train,
+            "train_cpu_s": train,
+            "epoch_cpu_s": train + val + 1.0,
+            "env_steps": 10_000,
+            "parts": parts,
+        }
+
+    eager, fast = prof(30.0, 12.0), prof(17.0, 12.0)
+    assert recipe_epoch_cpu_s(eager) == pytest.approx(30.0 + 6.0 + 1.0)
+    assert recipe_epoch_cpu_s(eager, eval_every=1) == pytest.approx(eager["epoch_cpu_s"])
+    r = ratios({"train_profile_eager": eager, "train_profile_compiled_bf16": fast, "env_step": {"steps_per_s": 1.0}})
+    assert r["profile_compiled_bf16_epoch_core_s_vs_eager"] == pytest.approx(30.0 / 43.0)
+    assert r["profile_compiled_bf16_recipe_epoch_core_s_vs_eager"] == pytest.approx(24.0 / 37.0)
+    with pytest.raises(ValueError, match="eval_every"):
+        recipe_epoch_cpu_s(eager, eval_every=0)
+    # the constant is what every recipe file states
+    assert {recipes.load_recipe(n).settings["eval_every"] for n in recipes.available()} == {RECIPE_EVAL_EVERY}
