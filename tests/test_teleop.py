@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import platform
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -783,6 +784,16 @@ def test_table_iv_merge_re_measures_one_policy_and_keeps_the_other_rows(tmp_path
     assert list(on_disk["cells"]) == ["imu/zero", "imu/random"] and on_disk["config"]["policies"] == ["zero", "random"]
     assert on_disk["cells"]["imu/zero"] == json.loads(json.dumps(first["cells"]["imu/zero"]))  # kept as it was
     assert on_disk["created"] == first["created"] and list(on_disk["remeasured"]) == ["random"]
+    # the file keeps the first run's machine; the re-measured rows name their own
+    assert on_disk["machine"] == first["machine"] and on_disk["remeasured"]["random"]["machine"]["platform"]
+    previous = {**on_disk, "machine": {"cpus": 2, "python": "3.11.7", "platform": "Linux-first-run"}}
+    out.write_text(json.dumps(previous))
+    again = table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("random",), out=out, merge=True)
+    assert again["machine"]["platform"] == "Linux-first-run"
+    header = table_iv_markdown([again]).splitlines()[2]
+    assert "on Linux-first-run (2 CPUs)" in header
+    assert f"re-measured {again['remeasured']['random']['created']} on {platform.platform()}" in header
+    out.write_text(json.dumps(on_disk))
     assert merged["cells"]["imu/random"]["tests"][0]["seed"] == 0
     assert "Rows of `random` re-measured" in table_iv_markdown([on_disk])
     with pytest.raises(ValueError, match=r"cannot merge.*tests 1 .asked 2"):

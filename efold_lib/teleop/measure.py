@@ -236,6 +236,7 @@ def table_iv(
                 cells[key] = cell
     finally:
         env.close()
+    this_machine = {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
     result: dict[str, Any] = {
         "what": "EFOLD Table IV, telemanipulation part: stand-in operator through simulated sensors",
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -259,7 +260,7 @@ def table_iv(
                 "loop_ms_p99": "ms",
             },
         },
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "machine": this_machine,
         "wall_s": time.perf_counter() - t_start,
         "missing_policies": missing,
         "cells": cells,
@@ -272,12 +273,14 @@ def table_iv(
         result["config"]["policies"] = order
         result["created"] = previous["created"]
         result["wall_s"] = previous.get("wall_s", math.nan)
+        result["machine"] = previous.get("machine", result["machine"])  # the first run's; each re-run's is its own
         result["remeasured"] = {
             **previous.get("remeasured", {}),
             **{
                 name: {
                     "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                     "wall_s": time.perf_counter() - t_start,
+                    "machine": this_machine,
                 }
                 for name in loaded
             },
@@ -324,7 +327,9 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             f"({res['machine'].get('cpus', '?')} CPUs), {res['created']}, {res.get('wall_s', math.nan):.0f} s; "
             f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row."
             + "".join(
-                f" Rows of `{name}` re-measured {r['created']} (`--merge --policies {name}`)."
+                f" Rows of `{name}` re-measured {r['created']}"
+                + (f" on {r['machine'].get('platform', '?')}" if r.get("machine") else "")
+                + f" (`--merge --policies {name}`)."
                 for name, r in res.get("remeasured", {}).items()
             )
         )
