@@ -56,10 +56,34 @@ def test_library_code_never_imports_the_command_line_layer():
     assert sum(_is_cli(_module_name(p)) for p in _library_modules()) >= 5  # the layer exists and is found
 
 
+def _readme_names(text: str) -> set[str]:
+    """The names a README gives in backticks, with each row's shorthands written out: after
+    ``paper-sparse-seed1.csv``, ``-seed2.csv`` names ``paper-sparse-seed2.csv``, and after ``bench.json``, ``.md``
+    names ``bench.md``."""
+    named: set[str] = set()
+    for line in text.splitlines():
+        prev = None
+        for token in (t.strip().rstrip("/") for t in re.findall(r"`([^`]+)`", line)):
+            short = re.match(r"(-[A-Za-z]+|\.)[A-Za-z0-9_.-]*$", token)
+            if short and prev is not None and short.group(1) in prev:
+                token = prev[: prev.rfind(short.group(1))] + token
+            else:
+                prev = token
+            named.add(token)
+    return named
+
+
+def test_readme_shorthands_are_written_out():
+    names = _readme_names("| `paper-sparse-seed1.csv`, `-seed2.csv` | `results/b.json`, `.md` |\n| `-seed3.csv` |")
+    assert {"paper-sparse-seed2.csv", "results/b.md", "-seed3.csv"} <= names
+    assert "paper-sparse-seed3.csv" not in names  # a shorthand reads its own row only
+
+
 def test_every_file_in_data_is_named_in_its_readme():
     """A tracked file counts as indexed when ``data/README.md`` names it, in backticks, by its path under
-    ``data/``, its file name, or a folder it is in (a checkpoint or policy folder is one row)."""
-    named = {t.strip().rstrip("/") for t in re.findall(r"`([^`]+)`", (ROOT / "data" / "README.md").read_text())}
+    ``data/``, its file name, or a folder below the top level that it is in (a checkpoint or policy folder is one
+    row; ``training/`` or ``results/`` alone indexes nothing)."""
+    named = _readme_names((ROOT / "data" / "README.md").read_text())
     files = subprocess.run(["git", "ls-files", "data"], cwd=ROOT, capture_output=True, text=True, check=True)
     tracked = files.stdout.split()
     assert len(tracked) > 50
@@ -68,8 +92,8 @@ def test_every_file_in_data_is_named_in_its_readme():
         rel = PurePosixPath(f).relative_to("data")
         if str(rel) == "README.md":
             continue
-        names = {str(rel), rel.name} | {str(p) for p in rel.parents if str(p) != "."}
-        names |= {p.name for p in rel.parents if str(p) != "."}
+        folders = [p for p in rel.parents if len(p.parts) >= 2]
+        names = {str(rel), rel.name} | {str(p) for p in folders} | {p.name for p in folders}
         if not names & named:
             missing.append(str(rel))
     assert missing == [], f"not in data/README.md: {missing}"
