@@ -410,7 +410,7 @@ validation."""
 def recipe_epoch_cpu_s(profile: dict[str, Any], eval_every: int = RECIPE_EVAL_EVERY) -> float:
     """The mean core-seconds of one epoch of a :func:`efold_lib.profiling.profile_epoch` result when the run
     validates every ``eval_every``-th epoch: the training, the checkpoint, and ``1 / eval_every`` of the validation."""
-    if not (isinstance(eval_every, int) and eval_every >= 1):
+    if isinstance(eval_every, bool) or not isinstance(eval_every, int) or eval_every < 1:
         raise ValueError(f"eval_every must be an int >= 1, got {eval_every!r}")
     parts = profile["parts"]
     return float(profile["train_cpu_s"]) + parts["validation"]["cpu_s"] / eval_every + parts["checkpoint"]["cpu_s"]
