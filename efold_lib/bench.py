@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import resource
 import time
 from collections.abc import Callable
@@ -47,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from efold_lib.bench_training import PROFILES, TRAIN_RECIPES, _m_profile, _m_train, m_her_sample, m_rollout_action
+from efold_lib.common import machine_info, machine_label
 from efold_lib.goals import DT
 from efold_lib.profiling import call_rate
 
@@ -301,23 +301,8 @@ def run_measurement(name: str, seconds: float) -> dict[str, Any]:
 
 
 def _machine() -> dict[str, Any]:
-    import mujoco
-    import torch
-
-    info = {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "torch": torch.__version__,
-    }
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        info["cpu"] = names[0] if names else platform.processor()
-    except OSError:  # pragma: no cover
-        info["cpu"] = platform.processor()
+    """:func:`efold_lib.common.machine_info` plus the load average when the bench starts."""
+    info = machine_info()
     try:
         info["loadavg_start"] = os.getloadavg()
     except OSError:  # pragma: no cover
@@ -422,8 +407,8 @@ def bench_markdown(res: dict[str, Any]) -> str:
     r = res["results"]
     rt = {k: math.nan if v is None else v for k, v in res["ratios"].items()}  # JSON writes NaN as null
     lines = [
-        f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {m.get('cpu')} "
-        f"({m.get('cpus')} CPUs), Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
+        f"Measured by `python -m efold_lib bench{' --quick' if res['quick'] else ''}` on {machine_label(m)}, "
+        f"Python {m.get('python')}, MuJoCo {m.get('mujoco')}, torch {m.get('torch')}, "
         f"{res['created']}; load average at the start {m.get('loadavg_start')}.",
         "",
         "| measurement | result | peak RSS (MB) |",

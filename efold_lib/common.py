@@ -46,10 +46,12 @@ __all__ = [
     "atomic_write",
     "replace_dir",
     "check_name",
+    "cpu_model",
     "finite_or_none",
     "json_safe",
     "json_text",
     "machine_info",
+    "machine_label",
     "write_json",
 ]
 
@@ -229,6 +231,32 @@ def write_json(data: Any, out: str | os.PathLike[str]) -> Path | None:
     return atomic_write(out, text)
 
 
+def cpu_model(cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
+    """The CPU's model name, with its family and model numbers where ``/proc/cpuinfo`` gives them (a bare
+    "AMD EPYC" names several generations); ``platform.processor()`` or ``None`` where the file cannot be read."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return platform.processor() or None
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() in ("model name", "cpu family", "model") and key.strip() not in fields:
+            fields[key.strip()] = value.strip()
+    name = fields.get("model name") or platform.processor() or None
+    if name and "cpu family" in fields and "model" in fields:
+        name = f"{name} (family {fields['cpu family']}, model {fields['model']})"
+    return name
+
+
+def machine_label(machine: Mapping[str, Any]) -> str:
+    """One line naming the machine of a result file: its CPU (or platform) and CPU count. Reads the records of
+    :func:`machine_info` and the older ones that said ``cpus`` and ``processor``."""
+    what = machine.get("cpu") or machine.get("platform") or machine.get("processor") or "?"
+    cpus = machine.get("cpu_count", machine.get("cpus", "?"))
+    return f"{what} ({cpus} CPUs)"
+
+
 def machine_info() -> dict[str, Any]:
     """Where and with what a result was measured: platform, CPU count, library versions, UTC time, git commit."""
     import mujoco
@@ -238,6 +266,7 @@ def machine_info() -> dict[str, Any]:
         "platform": platform.platform(),
         "machine": platform.machine(),
         "processor": platform.processor() or None,
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "numpy": np.__version__,

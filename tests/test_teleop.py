@@ -5,13 +5,13 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import platform
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from efold_lib.common import machine_info, machine_label
 from efold_lib.env import DT
 from efold_lib.teleop import (
     Command,
@@ -792,7 +792,8 @@ def test_table_iv_merge_re_measures_one_policy_and_keeps_the_other_rows(tmp_path
     assert again["machine"]["platform"] == "Linux-first-run"
     header = table_iv_markdown([again]).splitlines()[2]
     assert "on Linux-first-run (2 CPUs)" in header
-    assert f"re-measured {again['remeasured']['random']['created']} on {platform.platform()}" in header
+    this = machine_label(machine_info())
+    assert f"re-measured {again['remeasured']['random']['created']} on {this}" in header
     out.write_text(json.dumps(on_disk))
     assert merged["cells"]["imu/random"]["tests"][0]["seed"] == 0
     assert "Rows of `random` re-measured" in table_iv_markdown([on_disk])

@@ -17,6 +17,7 @@ import gymnasium
 import numpy as np
 import torch as th
 
+from efold_lib.common import cpu_model
 from efold_lib.env import make_env
 from efold_lib.training.build import build_model, export_policy, make_vec_env, reward_kwargs
 from efold_lib.training.checkpoints import (
@@ -55,6 +56,7 @@ def versions() -> dict[str, str]:
         "gymnasium_robotics": gymnasium_robotics.__version__,
         "stable_baselines3": stable_baselines3.__version__,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}",
+        "cpu": cpu_model() or "unknown",
     }
 
 
