@@ -583,6 +583,30 @@ def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path
     assert f"| targets met | {met} |" in md  # the matrix counts the candidate's targets as its own table does
 
 
+def test_the_seed_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_out_of_the_mean():
+    from efold_lib.evaluation.anticipation import SPREAD_KEYS, seed_spread, targets
+    from efold_lib.paths import RESULTS_DIR
+
+    res = json.loads((RESULTS_DIR / "anticipation-seeds" / "anticipation.json").read_text())
+    policies = ["best+autolead"] + [f"best-seed{s}+autolead" for s in (2, 3, 4, 5)]
+    out = seed_spread([(res, p) for p in policies])
+    assert out["seeds"] == 5 and [r["policy"] for r in out["rows"]] == policies
+    for row in out["rows"]:
+        t = targets(res, row["policy"], "efold-authors", "best")
+        assert row["met"] == sum(v["met"] for v in t.values())
+        assert all(row[k] == t[k]["value"] for k in SPREAD_KEYS)
+    met = [r["met"] for r in out["rows"]]
+    assert out["summary"]["met"] == {"mean": np.mean(met), "min": min(met), "max": max(met), "unsettled": 0}
+    # a step with an unsettled trial has no worst settling: counted, and left out of the mean
+    col = [r["step_2rad_settling_max_steps"] for r in out["rows"]]
+    settled = [v for v in col if v is not None]
+    s2 = out["summary"]["step_2rad_settling_max_steps"]
+    assert s2["unsettled"] == col.count(None) > 0 and s2["mean"] == pytest.approx(np.mean(settled))
+    assert s2["max"] == max(settled)
+    with pytest.raises(ValueError, match="at least one"):
+        seed_spread([])
+
+
 def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():
     from efold_lib.evaluation.selection import shortlist
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import re
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -439,6 +440,41 @@ def targets(result: dict[str, Any], candidate: str, authors: str, best: str) -> 
             "met": bool(s["all_settled"] and worst is not None and worst <= limit),
         }
     return out
+
+
+SPREAD_KEYS = (
+    "table2_abs_latency_steps_max",
+    "table2_mse_over_authors_max",
+    "step_2rad_settling_max_steps",
+    "step_3rad_settling_max_steps",
+)
+
+
+def seed_spread(
+    entries: Sequence[tuple[dict[str, Any], str]], authors: str = "efold-authors", best: str = "best"
+) -> dict[str, Any]:
+    """One recipe over its seeds: for each ``(comparison result, policy)`` pair (one per seed, each from its own
+    ``anticipation`` run), the targets met and the values behind four of them; then the mean, min and max of each
+    over the seeds. A large step that left a trial unsettled has no worst settling: it is counted in ``unsettled``
+    and left out of that column's mean, min and max."""
+    if not entries:
+        raise ValueError("seed_spread needs at least one (result, policy) pair")
+    rows = []
+    for result, policy in entries:
+        t = targets(result, policy, authors, best)
+        rows.append(
+            {"policy": policy, "met": sum(v["met"] for v in t.values())} | {k: t[k]["value"] for k in SPREAD_KEYS}
+        )
+    summary: dict[str, Any] = {}
+    for key in ("met", *SPREAD_KEYS):
+        values = [r[key] for r in rows if r[key] is not None]
+        summary[key] = {
+            "mean": float(np.mean(values)) if values else None,
+            "min": min(values, default=None),
+            "max": max(values, default=None),
+            "unsettled": len(rows) - len(values),
+        }
+    return {"rows": rows, "summary": summary, "seeds": len(rows)}
 
 
 def markdown(result: dict[str, Any]) -> str:
