@@ -584,7 +584,7 @@ def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path
 
 
 def test_the_seed_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_out_of_the_mean():
-    from efold_lib.evaluation.anticipation import SPREAD_KEYS, seed_spread, targets
+    from efold_lib.evaluation.anticipation import SPREAD_KEYS, seed_spread, spread_markdown, targets
     from efold_lib.paths import RESULTS_DIR
 
     res = json.loads((RESULTS_DIR / "anticipation-seeds" / "anticipation.json").read_text())
@@ -603,6 +603,10 @@ def test_the_seed_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_ou
     s2 = out["summary"]["step_2rad_settling_max_steps"]
     assert s2["unsettled"] == col.count(None) > 0 and s2["mean"] == pytest.approx(np.mean(settled))
     assert s2["max"] == max(settled)
+    md = spread_markdown({"five seeds": out}).splitlines()
+    assert len(md) == 3 and md[2].startswith("| five seeds | 5 | ")
+    assert f"| {np.mean(met):.1f} ({min(met)}-{max(met)}) |" in md[2]
+    assert f"{s2['mean']:.1f} ({s2['min']}-{s2['max']}), {s2['unsettled']} unsettled" in md[2]
     with pytest.raises(ValueError, match="at least one"):
         seed_spread([])
 

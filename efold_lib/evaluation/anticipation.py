@@ -477,6 +477,32 @@ def seed_spread(
     return {"rows": rows, "summary": summary, "seeds": len(rows)}
 
 
+def spread_markdown(spreads: dict[str, dict[str, Any]]) -> str:
+    """:func:`seed_spread` results, one row per arm (its label as key): mean (min-max) over the seeds of the targets
+    met and the values behind four of them; a large step's unsettled seeds are counted in brackets."""
+
+    def cell(v: dict[str, Any], digits: int) -> str:
+        if v["mean"] is None:
+            return f"none settled ({v['unsettled']})"
+        lo, hi = (f"{x:.{digits}f}" if isinstance(x, float) else str(x) for x in (v["min"], v["max"]))
+        text = f"{v['mean']:.{digits}f} ({lo}-{hi})"
+        return text + (f", {v['unsettled']} unsettled" if v["unsettled"] else "")
+
+    lines = [
+        "| arm | seeds | targets met (of 7) | Table II max abs L (steps) | Table II max MSE / authors' | "
+        "2 rad worst settling (steps) | 3 rad worst settling (steps) |",
+        "|---|---:|---|---|---|---|---|",
+    ]
+    for label, sp in spreads.items():
+        m = sp["summary"]
+        lines.append(
+            f"| {label} | {sp['seeds']} | {cell(m['met'], 1)} | {cell(m['table2_abs_latency_steps_max'], 2)} | "
+            f"{cell(m['table2_mse_over_authors_max'], 2)} | {cell(m['step_2rad_settling_max_steps'], 1)} | "
+            f"{cell(m['step_3rad_settling_max_steps'], 1)} |"
+        )
+    return "\n".join(lines)
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The comparison as Markdown tables (one row per policy)."""
     specs = result["policies"]
