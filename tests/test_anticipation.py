@@ -583,13 +583,13 @@ def test_the_anticipation_command_writes_the_comparison_and_its_targets(tmp_path
     assert f"| targets met | {met} |" in md  # the matrix counts the candidate's targets as its own table does
 
 
-def test_the_seed_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_out_of_the_mean():
-    from efold_lib.evaluation.anticipation import SPREAD_KEYS, seed_spread, spread_markdown, targets
+def test_the_targets_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_out_of_the_mean():
+    from efold_lib.evaluation.anticipation import SPREAD_KEYS, targets, targets_spread, targets_spread_markdown
     from efold_lib.paths import RESULTS_DIR
 
     res = json.loads((RESULTS_DIR / "anticipation-seeds" / "anticipation.json").read_text())
     policies = ["best+autolead"] + [f"best-seed{s}+autolead" for s in (2, 3, 4, 5)]
-    out = seed_spread([(res, p) for p in policies])
+    out = targets_spread([(res, p) for p in policies])
     assert out["seeds"] == 5 and [r["policy"] for r in out["rows"]] == policies
     for row in out["rows"]:
         t = targets(res, row["policy"], "efold-authors", "best")
@@ -603,12 +603,12 @@ def test_the_seed_spread_counts_each_seeds_targets_and_leaves_unsettled_steps_ou
     s2 = out["summary"]["step_2rad_settling_max_steps"]
     assert s2["unsettled"] == col.count(None) > 0 and s2["mean"] == pytest.approx(np.mean(settled))
     assert s2["max"] == max(settled)
-    md = spread_markdown({"five seeds": out}).splitlines()
+    md = targets_spread_markdown({"five seeds": out}).splitlines()
     assert len(md) == 3 and md[2].startswith("| five seeds | 5 | ")
     assert f"| {np.mean(met):.1f} ({min(met)}-{max(met)}) |" in md[2]
     assert f"{s2['mean']:.1f} ({s2['min']}-{s2['max']}), {s2['unsettled']} unsettled" in md[2]
     with pytest.raises(ValueError, match="at least one"):
-        seed_spread([])
+        targets_spread([])
 
 
 def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():

@@ -450,7 +450,7 @@ SPREAD_KEYS = (
 )
 
 
-def seed_spread(
+def targets_spread(
     entries: Sequence[tuple[dict[str, Any], str]], authors: str = "efold-authors", best: str = "best"
 ) -> dict[str, Any]:
     """One recipe over its seeds: for each ``(comparison result, policy)`` pair (one per seed, each from its own
@@ -458,7 +458,7 @@ def seed_spread(
     over the seeds. A large step that left a trial unsettled has no worst settling: it is counted in ``unsettled``
     and left out of that column's mean, min and max."""
     if not entries:
-        raise ValueError("seed_spread needs at least one (result, policy) pair")
+        raise ValueError("targets_spread needs at least one (result, policy) pair")
     rows = []
     for result, policy in entries:
         t = targets(result, policy, authors, best)
@@ -477,8 +477,8 @@ def seed_spread(
     return {"rows": rows, "summary": summary, "seeds": len(rows)}
 
 
-def spread_markdown(spreads: dict[str, dict[str, Any]]) -> str:
-    """:func:`seed_spread` results, one row per arm (its label as key): mean (min-max) over the seeds of the targets
+def targets_spread_markdown(spreads: dict[str, dict[str, Any]]) -> str:
+    """:func:`targets_spread` results, one row per arm (its label as key): mean (min-max) over the seeds of the targets
     met and the values behind four of them; a large step's unsettled seeds are counted in brackets."""
 
     def cell(v: dict[str, Any], digits: int) -> str:
