@@ -479,7 +479,7 @@ def targets_spread(
 
 def targets_spread_markdown(spreads: dict[str, dict[str, Any]]) -> str:
     """:func:`targets_spread` results, one row per arm (its label as key): mean (min-max) over the seeds of the targets
-    met and the values behind four of them; a large step's unsettled seeds are counted in brackets."""
+    met and the values behind four of them; a large step's seeds with an unsettled trial are counted after the range."""
 
     def cell(v: dict[str, Any], digits: int) -> str:
         if v["mean"] is None:
