@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 from efold_lib.common import cpu_model, machine_info, machine_label
@@ -62,3 +64,15 @@ def test_no_other_module_builds_its_own_machine_record():
             ):
                 offenders.append(f"{path.relative_to(LIB)}:{node.lineno} platform.{node.func.attr}()")
     assert not offenders, offenders
+
+
+def test_a_subprocess_imports_this_checkouts_library(tmp_path):
+    """Kernels and CLI subprocesses run the code under test, not another install (tests/conftest.py)."""
+    out = subprocess.run(
+        [sys.executable, "-c", "import efold_lib; print(efold_lib.__file__)"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert Path(out.stdout.strip()).resolve().parent == LIB
