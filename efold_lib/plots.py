@@ -59,6 +59,7 @@ __all__ = [
     "plot_tracking",
     "rgb",
     "show_figure",
+    "split_finished",
 ]
 
 GOAL_LABEL = "goal (end effect)"
@@ -280,6 +281,18 @@ def load_curves(pattern: str, directory: str | os.PathLike[str] | None = None) -
         if rows:
             out[path.stem] = {k: _column([r[k] for r in rows]) for k in rows[0]}
     return out
+
+
+def split_finished(
+    curves: dict[str, dict[str, np.ndarray]], epochs: int
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, np.ndarray]]]:
+    """``(finished, in_progress)``: the curves whose last epoch reached ``epochs``, and the others (a run staged
+    across sittings that has not got there yet). A seed spread takes the finished ones only: :func:`plot_curves`
+    compares runs on their common prefix, so one short run would cut every seed's curve to its length."""
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    done = {k: c for k, c in curves.items() if len(c["epoch"]) and int(c["epoch"][-1]) >= epochs}
+    return done, {k: c for k, c in curves.items() if k not in done}
 
 
 def plot_curves(

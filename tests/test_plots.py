@@ -222,3 +222,19 @@ def test_curves_with_text_columns_load_and_plot(tmp_path):
     assert list(c["validator_note"]) == ["", "validator crashed"]
     ax = plot_curves(curves, x="env_steps")
     assert len(ax.lines) >= 1
+
+
+def test_split_finished_keeps_a_short_run_out_of_the_seed_spread():
+    from efold_lib import plots
+
+    def curve(last: int) -> dict[str, np.ndarray]:
+        epoch = np.arange(2, last + 1, 2, dtype=float)
+        return {"epoch": epoch, "env_steps": epoch * 1e4, "success_01": np.linspace(0.1, 0.8, epoch.size)}
+
+    curves = {"paper-sparse-seed0": curve(200), "paper-sparse-seed1": curve(200), "paper-sparse-seed3": curve(48)}
+    done, running = plots.split_finished(curves, 200)
+    assert list(done) == ["paper-sparse-seed0", "paper-sparse-seed1"] and list(running) == ["paper-sparse-seed3"]
+    ax = plots.plot_curves(done)
+    assert ax.lines[0].get_xdata()[-1] == 200  # the mean runs to the end: the short run does not cut it
+    with pytest.raises(ValueError, match="epochs"):
+        plots.split_finished(curves, 0)
