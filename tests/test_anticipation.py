@@ -609,6 +609,8 @@ def test_the_targets_spread_counts_each_seeds_targets_and_leaves_unsettled_steps
     assert f"{s2['mean']:.1f} ({s2['min']}-{s2['max']}), {s2['unsettled']} unsettled" in md[2]
     with pytest.raises(ValueError, match="at least one"):
         targets_spread([])
+    with pytest.raises(ValueError, match="anticipate-seed9 not in that comparison"):
+        targets_spread([(res, "anticipate-seed9")])
 
 
 def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():

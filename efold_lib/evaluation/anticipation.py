@@ -461,6 +461,11 @@ def targets_spread(
         raise ValueError("targets_spread needs at least one (result, policy) pair")
     rows = []
     for result, policy in entries:
+        missing = [p for p in (policy, authors, best) if p not in result.get("results", {})]
+        if missing:
+            raise ValueError(
+                f"{', '.join(missing)} not in that comparison (it has {', '.join(result.get('results', {}))})"
+            )
         t = targets(result, policy, authors, best)
         rows.append(
             {"policy": policy, "met": sum(v["met"] for v in t.values())} | {k: t[k]["value"] for k in SPREAD_KEYS}
