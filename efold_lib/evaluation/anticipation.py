@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.common import DT, MAX_LEAD, TEST_SEED, finite_or_none
+from efold_lib.common import DT, MAX_LEAD, TEST_SEED, finite_or_none, machine_label
 from efold_lib.env import quat_yaw
 from efold_lib.evaluation.parallel import check_positive_int
 from efold_lib.evaluation.protocols import sinusoid_protocol, step_protocol
@@ -442,6 +442,11 @@ def targets(result: dict[str, Any], candidate: str, authors: str, best: str) -> 
     return out
 
 
+def targets_met(checked: dict[str, Any]) -> int:
+    """How many of :func:`targets`' targets are met."""
+    return sum(bool(t["met"]) for t in checked.values())
+
+
 SPREAD_KEYS = (
     "table2_abs_latency_steps_max",
     "table2_mse_over_authors_max",
@@ -467,9 +472,7 @@ def targets_spread(
                 f"{', '.join(missing)} not in that comparison (it has {', '.join(result.get('results', {}))})"
             )
         t = targets(result, policy, authors, best)
-        rows.append(
-            {"policy": policy, "met": sum(v["met"] for v in t.values())} | {k: t[k]["value"] for k in SPREAD_KEYS}
-        )
+        rows.append({"policy": policy, "met": targets_met(t)} | {k: t[k]["value"] for k in SPREAD_KEYS})
     summary: dict[str, Any] = {}
     for key in ("met", *SPREAD_KEYS):
         values = [r[key] for r in rows if r[key] is not None]
@@ -559,11 +562,7 @@ def report_markdown(result: dict[str, Any]) -> str:
     """``anticipation.md``: the command and machine, :func:`markdown`'s tables, the targets of the candidate and
     every policy against every target."""
     machine = result.get("machine") or {}
-    where = ", ".join(
-        f"{machine[k]} CPUs" if k == "cpu_count" else str(machine[k])
-        for k in ("platform", "cpu_count", "utc")
-        if k in machine
-    )
+    where = f"{machine_label(machine)}, {machine.get('utc', '?')}" if machine else ""
     head = (
         f"# Anticipation comparison\n\n`{result.get('command', '')}`"
         + (f" on {where}" if where else "")
@@ -613,5 +612,5 @@ def _targets_matrix(result: dict[str, Any]) -> str:
             t = checked[p][k]
             cells.append(f"{'met' if t['met'] else 'not met'} ({_shown(t['value'])})")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    lines.append("| targets met | " + " | ".join(str(sum(t["met"] for t in checked[p].values())) for p in names) + " |")
+    lines.append("| targets met | " + " | ".join(str(targets_met(checked[p])) for p in names) + " |")
     return "\n".join(lines) + "\n"
