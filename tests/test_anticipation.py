@@ -611,6 +611,14 @@ def test_the_targets_spread_counts_each_seeds_targets_and_leaves_unsettled_steps
         targets_spread([])
     with pytest.raises(ValueError, match="anticipate-seed9 not in that comparison"):
         targets_spread([(res, "anticipate-seed9")])
+    # the committed five-seed arms read their comparisons from data/results (notebook 04, the experiment log)
+    from efold_lib.evaluation.anticipation import SEED_ARMS, committed_targets_spreads
+
+    committed = committed_targets_spreads()
+    assert list(committed) == list(SEED_ARMS) and all(sp["seeds"] == 5 for sp in committed.values())
+    assert committed["efold-best, +autolead"] == out
+    with pytest.raises(FileNotFoundError, match=r"anticipation\.json not found"):
+        committed_targets_spreads(results_dir=RESULTS_DIR / "no-such-folder")
 
 
 def test_the_shortlist_takes_passing_candidates_first_by_mean_sinusoid_mse():

@@ -25,10 +25,13 @@ the gain, so the goal shown stays within ``R`` rad of the block on the side the 
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import re
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,6 +46,7 @@ from efold_lib.evaluation.trials import SINUSOID_CONDITIONS, SINUSOID_STEPS, res
 from efold_lib.goal_moves import MOTIONS, motion
 from efold_lib.goals import Sinusoid
 from efold_lib.metrics import saturation_pct, wrap_angle, wrapped_mse
+from efold_lib.paths import RESULTS_DIR
 from efold_lib.rotations import turn_about_z
 from efold_lib.sensors.base import Unwrapper
 from efold_lib.teleop.lag import LagEstimator
@@ -483,6 +487,33 @@ def targets_spread(
             "unsettled": len(rows) - len(values),
         }
     return {"rows": rows, "summary": summary, "seeds": len(rows)}
+
+
+SEED_ARMS: dict[str, list[tuple[str, str]]] = {
+    "efold-best, +autolead": [("anticipation-seeds", "best+autolead")]
+    + [("anticipation-seeds", f"best-seed{s}+autolead") for s in (2, 3, 4, 5)],
+    "anticipate's recipe, +autolead": [("anticipation-seeds", "anticipate+autolead")]
+    + [("anticipation-anticipate-seeds23", f"anticipate-seed{s}+autolead") for s in (2, 3)]
+    + [("anticipation-anticipate-seeds", f"anticipate-seed{s}+autolead") for s in (4, 5)],
+}
+"""The committed five-seed arms: for each seed (1-5), the comparison folder in ``data/results/`` that measured it and
+the policy spec there. Seed 1 is ``best`` and ``anticipate``; seeds 2-5 are their ``-seedS`` policies."""
+
+
+def committed_targets_spreads(
+    arms: dict[str, list[tuple[str, str]]] | None = None, results_dir: str | os.PathLike[str] | None = None
+) -> dict[str, dict[str, Any]]:
+    """:func:`targets_spread` of each arm of ``arms`` (default :data:`SEED_ARMS`), read from the comparisons'
+    ``anticipation.json`` in ``results_dir`` (default ``data/results/``)."""
+    root = Path(results_dir) if results_dir is not None else RESULTS_DIR
+    arms = SEED_ARMS if arms is None else arms
+    loaded: dict[str, dict[str, Any]] = {}
+    for folder in sorted({f for entries in arms.values() for f, _ in entries}):
+        path = root / folder / "anticipation.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} not found: run its `python -m efold_lib anticipation` (data/README.md)")
+        loaded[folder] = json.loads(path.read_text(encoding="utf-8"))
+    return {label: targets_spread([(loaded[f], p) for f, p in entries]) for label, entries in arms.items()}
 
 
 def targets_spread_markdown(spreads: dict[str, dict[str, Any]]) -> str:
