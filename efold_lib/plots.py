@@ -55,6 +55,7 @@ __all__ = [
     "POLICY_COLOURS",
     "frame_strip",
     "policy_colour",
+    "plot_in_progress",
     "plot_rewards_vs_error",
     "plot_tracking",
     "rgb",
@@ -295,6 +296,27 @@ def split_finished(
     return done, {k: c for k, c in curves.items() if k not in done}
 
 
+def _x_scale(x: str) -> float:
+    """A curve column's plotting scale: ``wall_clock_s`` is drawn in hours, the rest as they are."""
+    return 1.0 / 3600.0 if x == "wall_clock_s" else 1.0
+
+
+def plot_in_progress(
+    curves: dict[str, dict[str, np.ndarray]],
+    x: str = "epoch",
+    y: str = "success_01",
+    ax: Axes | None = None,
+    color: str | None = None,
+) -> Axes:
+    """Each unfinished run (:func:`split_finished`'s second part) as a thin dashed line labelled "(in progress)",
+    on the same axes and scale as :func:`plot_curves`."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.5))
+    for name, c in curves.items():
+        ax.plot(c[x] * _x_scale(x), c[y], ls="--", lw=0.8, color=color, label=f"{name} (in progress)")
+    return ax
+
+
 def plot_curves(
     curves: dict[str, dict[str, np.ndarray]],
     x: str = "epoch",
@@ -312,7 +334,7 @@ def plot_curves(
         _, ax = plt.subplots(figsize=(6, 3.5))
     if not curves:
         raise ValueError("no curves to plot")
-    scale = 1.0 / 3600.0 if x == "wall_clock_s" else 1.0
+    scale = _x_scale(x)
     n = min(len(c[y]) for c in curves.values())
     xs = np.mean([c[x][:n] for c in curves.values()], axis=0) * scale
     ys = np.array([c[y][:n] for c in curves.values()])

@@ -229,12 +229,21 @@ def test_split_finished_keeps_a_short_run_out_of_the_seed_spread():
 
     def curve(last: int) -> dict[str, np.ndarray]:
         epoch = np.arange(2, last + 1, 2, dtype=float)
-        return {"epoch": epoch, "env_steps": epoch * 1e4, "success_01": np.linspace(0.1, 0.8, epoch.size)}
+        return {
+            "epoch": epoch,
+            "env_steps": epoch * 1e4,
+            "wall_clock_s": epoch * 90.0,
+            "success_01": np.linspace(0.1, 0.8, epoch.size),
+        }
 
     curves = {"paper-sparse-seed0": curve(200), "paper-sparse-seed1": curve(200), "paper-sparse-seed3": curve(48)}
     done, running = plots.split_finished(curves, 200)
     assert list(done) == ["paper-sparse-seed0", "paper-sparse-seed1"] and list(running) == ["paper-sparse-seed3"]
     ax = plots.plot_curves(done)
     assert ax.lines[0].get_xdata()[-1] == 200  # the mean runs to the end: the short run does not cut it
+    plots.plot_in_progress(running, x="wall_clock_s", ax=ax, color="C1")
+    dashed = ax.lines[-1]
+    assert dashed.get_linestyle() == "--" and dashed.get_label() == "paper-sparse-seed3 (in progress)"
+    assert np.allclose(dashed.get_xdata(), running["paper-sparse-seed3"]["wall_clock_s"] / 3600)  # hours
     with pytest.raises(ValueError, match="epochs"):
         plots.split_finished(curves, 0)
