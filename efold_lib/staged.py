@@ -9,18 +9,26 @@ resumes from the repository alone (without its replay buffer, which is never com
 
 :func:`snapshot_run` copies a run's checkpoint, curve and kept top epochs into ``data/`` for a commit, while the run
 goes on (every file it copies is written atomically by the run).
+
+:func:`run_statuses` says where every run stands across sittings (``python -m efold_lib runs``): the epochs
+committed and on this machine, whether a resume here keeps the replay buffer, the live trainer (its lock,
+:mod:`efold_lib.training.runlock`), and the next command.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from efold_lib.common import replace_dir
 from efold_lib.paths import DATA_DIR, REPO_DIR, TRAINING_DIR
 from efold_lib.recipes import Recipe, config, load_recipe
+from efold_lib.training.config import CHECKPOINT, PROGRESS, REPLAY, STOP
+from efold_lib.training.runlock import lock_holder, run_lock
 
 RUNS_DIR: Path = REPO_DIR / "runs"
 """Where runs train (ignored by git: replay buffers and run folders never enter the repository)."""
@@ -35,8 +43,6 @@ def _epoch_of(run_dir: Path) -> int:
     payload = load_checkpoint(run_dir)
     if payload is None:
         return 0
-    import json
-
     return int(json.loads(payload["state"])["epoch"])
 
 
@@ -96,23 +102,24 @@ def train_recipe(
     first.validate()
     name = run_name(first)
     run_dir = Path(runs_root) / name
-    seed_from_data(run_dir, name, checkpoints)
-    _note_new_name(run_dir, run_name(config(rec, seed, 1, None)), overrides or {}, Path(checkpoints))
-    last_epoch = int(first.epochs)
-    ends = sorted({min(e, last_epoch) for e in rec.boundaries()})
-    start, result = time.time(), None
-    for end in ends:
-        done = _epoch_of(run_dir)
-        if done >= end:
-            continue
-        cfg = config(rec, seed, done + 1, overrides)
-        cfg.epochs = end
-        left = None if max_minutes is None else max_minutes - (time.time() - start) / 60.0
-        if left is not None and left <= 0:
-            break
-        result = train(cfg, run_dir, progress=progress, max_minutes=left, keep_buffer_at_end=end < last_epoch)
-        if result.epochs < end:  # stopped early (budget or STOP file): the next call goes on from here
-            break
+    with run_lock(run_dir):  # one trainer per run, across all its stages
+        seed_from_data(run_dir, name, checkpoints)
+        _note_new_name(run_dir, run_name(config(rec, seed, 1, None)), overrides or {}, Path(checkpoints))
+        last_epoch = int(first.epochs)
+        ends = sorted({min(e, last_epoch) for e in rec.boundaries()})
+        start, result = time.time(), None
+        for end in ends:
+            done = _epoch_of(run_dir)
+            if done >= end:
+                continue
+            cfg = config(rec, seed, done + 1, overrides)
+            cfg.epochs = end
+            left = None if max_minutes is None else max_minutes - (time.time() - start) / 60.0
+            if left is not None and left <= 0:
+                break
+            result = train(cfg, run_dir, progress=progress, max_minutes=left, keep_buffer_at_end=end < last_epoch)
+            if result.epochs < end:  # stopped early (budget or STOP file): the next call goes on from here
+                break
     return result
 
 
@@ -138,3 +145,153 @@ def snapshot_run(
     if (dest / "progress.csv").exists():
         shutil.copy2(dest / "progress.csv", Path(training) / f"{name}.csv")
     return dest
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """Where one run stands across sittings: what the repository holds, what this machine holds, what to do next."""
+
+    name: str
+    recipe: str | None
+    seed: int | None
+    target_epochs: int | None
+    """The epoch the run trains to (its recipe's end, or its ``epochs`` override); ``None`` if unknown."""
+    committed_epoch: int
+    """The epoch of ``data/checkpoints/<name>/checkpoint.pt`` (0: none committed)."""
+    local_epoch: int
+    """The epoch of ``runs/<name>/checkpoint.pt`` on this machine (0: none)."""
+    buffer_transitions: int | None
+    """Transitions in ``runs/<name>/replay_buffer.npz`` when the file matches the local checkpoint (``None``: no
+    file, or one from another step that a resume would not use)."""
+    stale_buffer_step: int | None
+    """The env step a replay buffer file that does not match the local checkpoint was written at (a live trainer
+    holds its buffer in memory and writes it when it stops)."""
+    trainer: dict[str, Any] | None
+    """The live process training the run (:func:`efold_lib.training.runlock.lock_holder`), if any."""
+    stop_pending: bool
+    """A ``STOP`` file waits for the trainer's next finished epoch."""
+    minutes_since_write: float | None
+    """Minutes since the local curve (``runs/<name>/progress.csv``) was last written."""
+    command: str
+    """The command that trains (resumes) the run."""
+
+    @property
+    def epoch(self) -> int:
+        return max(self.committed_epoch, self.local_epoch)
+
+    @property
+    def finished(self) -> bool:
+        return self.target_epochs is not None and self.epoch >= self.target_epochs
+
+    @property
+    def state(self) -> str:
+        """One phrase: finished, training, or how it would resume."""
+        if self.trainer is not None:
+            return f"training (process {self.trainer.get('pid')})" + (", STOP pending" if self.stop_pending else "")
+        if self.finished:
+            return "finished"
+        if self.local_epoch >= self.committed_epoch and self.local_epoch > 0:
+            return "resumes here " + ("with its replay buffer" if self.buffer_transitions else "with an empty buffer")
+        return "resumes from the repository with an empty buffer"
+
+    @property
+    def next_step(self) -> str:
+        """What to run next: snapshot uncommitted epochs, resume, or nothing."""
+        snap = f"{self.command} --snapshot" if self.recipe else f"snapshot_run({self.name!r})"
+        if self.local_epoch > self.committed_epoch:
+            return f"commit epochs {self.committed_epoch + 1}-{self.local_epoch}: {snap}"
+        if self.trainer is not None or self.finished:
+            return "-"
+        return self.command
+
+    def to_json(self) -> dict[str, Any]:
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        return {**out, "epoch": self.epoch, "finished": self.finished, "state": self.state, "next": self.next_step}
+
+
+def _buffer_at(run_dir: Path) -> tuple[int, int] | None:
+    """(env steps it was written at, transitions) of a run's replay buffer file, reading only its header array."""
+    import zipfile
+
+    import numpy as np
+
+    path = run_dir / REPLAY
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = [int(x) for x in z["meta"]]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+    return meta[0], (meta[1] if meta[4] else meta[3])
+
+
+def _status_of(name: str, runs_root: Path, checkpoints: Path) -> RunStatus:
+    from efold_lib.train import TrainConfig, load_checkpoint
+    from efold_lib.training.loop import regenerate_command
+
+    local, committed = runs_root / name, checkpoints / name
+    cfg_json: dict[str, Any] = {}
+    for d in (local, committed):
+        try:
+            cfg_json = json.loads((d / "config.json").read_text(encoding="utf-8"))
+            break
+        except (OSError, ValueError):
+            continue
+    cfg = TrainConfig.from_json(cfg_json) if cfg_json else None
+    target = None if cfg is None else int(cfg.epochs)
+    if cfg is not None and cfg.recipe:
+        try:
+            target = int(cfg.overrides.get("epochs", load_recipe(cfg.recipe).settings["epochs"]))
+        except ValueError:
+            pass
+    payload = load_checkpoint(local)
+    local_epoch = 0 if payload is None else int(json.loads(payload["state"])["epoch"])
+    buf = _buffer_at(local)
+    steps = None if payload is None else int(json.loads(payload["state"])["env_steps"])
+    curve = local / PROGRESS
+    return RunStatus(
+        name=name,
+        recipe=None if cfg is None else cfg.recipe or None,
+        seed=None if cfg is None else int(cfg.seed),
+        target_epochs=target,
+        committed_epoch=_epoch_of(committed),
+        local_epoch=local_epoch,
+        buffer_transitions=buf[1] if buf is not None and buf[0] == steps else None,
+        stale_buffer_step=buf[0] if buf is not None and buf[0] != steps else None,
+        trainer=lock_holder(local) if local.is_dir() else None,
+        stop_pending=(local / STOP).exists(),
+        minutes_since_write=round((time.time() - curve.stat().st_mtime) / 60.0, 1) if curve.exists() else None,
+        command="-" if cfg is None else regenerate_command(cfg),
+    )
+
+
+def run_statuses(
+    names: list[str] | None = None, runs_root: str | Path = RUNS_DIR, checkpoints: Path = CHECKPOINTS_DIR
+) -> list[RunStatus]:
+    """:class:`RunStatus` of every run with a checkpoint in ``data/checkpoints/`` or ``runs/`` (or of ``names``),
+    sorted by name."""
+    runs_root, checkpoints = Path(runs_root), Path(checkpoints)
+    if names is None:
+        found = {p.parent.name for root in (runs_root, checkpoints) for p in root.glob(f"*/{CHECKPOINT}")}
+        names = sorted(found)
+    return [_status_of(n, runs_root, checkpoints) for n in names]
+
+
+def status_markdown(statuses: list[RunStatus]) -> str:
+    """The statuses as a Markdown table (one row per run)."""
+    lines = [
+        "| run | epoch / target | committed | on this machine | replay buffer | last write (min ago) | state | next |",
+        "|---|---|---:|---:|---:|---:|---|---|",
+    ]
+    for s in statuses:
+        buf = "-" if s.buffer_transitions is None else f"{s.buffer_transitions:,}"
+        if s.stale_buffer_step is not None:
+            buf = f"file from step {s.stale_buffer_step:,}"
+        ago = "-" if s.minutes_since_write is None else f"{s.minutes_since_write:g}"
+        target = "?" if s.target_epochs is None else str(s.target_epochs)
+        lines.append(
+            f"| {s.name} | {s.epoch} / {target} | {s.committed_epoch} | {s.local_epoch} | {buf} | {ago} | "
+            f"{s.state} | `{s.next_step}` |"
+        )
+    return "\n".join(lines)

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from efold_lib.cli import CliError, finite_float, int_at_least, positive_float
+from efold_lib.training.runlock import RunLockedError
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "reward": ("dense", "sparse"),
@@ -219,7 +220,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         cfg = configs[0]
         run_dir = args.out / run_name(cfg)
-        r = train(cfg, run_dir, progress=True, max_minutes=args.max_minutes)
+        try:
+            r = train(cfg, run_dir, progress=True, max_minutes=args.max_minutes)
+        except RunLockedError as exc:
+            raise CliError(str(exc)) from None
         results = [
             {
                 "reward": cfg.reward,
@@ -270,9 +274,12 @@ def _run_recipe(args: argparse.Namespace, rec: Any, overrides: dict[str, Any], c
         raise CliError("--recipe runs its seeds in turn; start one command per seed to use several cores")
     results = []
     for c in configs:
-        r = train_recipe(
-            rec, c.seed, overrides, runs_root=runs_root, progress=not args.no_progress, max_minutes=args.max_minutes
-        )
+        try:
+            r = train_recipe(
+                rec, c.seed, overrides, runs_root=runs_root, progress=not args.no_progress, max_minutes=args.max_minutes
+            )
+        except RunLockedError as exc:
+            raise CliError(str(exc)) from None
         run_dir = Path(runs_root) / run_name(c)
         results.append(
             {
@@ -361,8 +368,41 @@ def add_ship_selected(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_ship_selected)
 
 
+def _runs(args: argparse.Namespace) -> int:
+    from efold_lib.cli import emit_json
+    from efold_lib.staged import CHECKPOINTS_DIR, RUNS_DIR, run_statuses, status_markdown
+
+    runs_root = args.out if args.out is not None else RUNS_DIR
+    if args.names:
+        missing = [n for n in args.names if not ((runs_root / n).is_dir() or (CHECKPOINTS_DIR / n).is_dir())]
+        if missing:
+            raise CliError(f"no run {missing[0]!r} in {runs_root} or {CHECKPOINTS_DIR}")
+    statuses = run_statuses(args.names or None, runs_root)
+    if args.json is not None:
+        emit_json([s.to_json() for s in statuses], args.json)
+    if args.json is None or str(args.json) != "-":
+        print(status_markdown(statuses))
+    return 0
+
+
+def add_runs(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "runs",
+        help="where every training run stands: epochs committed and here, replay buffer, trainer, next command",
+        description="One row per run with a checkpoint in data/checkpoints/ or runs/: the epoch reached against its "
+        "target, the committed and local checkpoints' epochs, whether a resume here keeps its replay buffer, the "
+        "live trainer (its lock file), and the next command (snapshot, resume, or nothing).",
+    )
+    p.add_argument("names", nargs="*", metavar="RUN", help="run names (default: every run)")
+    p.add_argument("--out", type=Path, default=None, help="the runs folder (default: runs/)")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the statuses as JSON ('-': stdout only)")
+    p.set_defaults(func=_runs)
+
+
 def add_cli_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``train``, ``ship-median`` and ``ship-selected`` (called by :func:`efold_lib.cli.build_parser`)."""
+    """Register ``train``, ``ship-median``, ``ship-selected`` and ``runs`` (called by
+    :func:`efold_lib.cli.build_parser`)."""
     add_train(sub)
     add_ship_median(sub)
     add_ship_selected(sub)
+    add_runs(sub)

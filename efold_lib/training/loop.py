@@ -29,6 +29,7 @@ from efold_lib.training.checkpoints import (
     save_replay_buffer,
 )
 from efold_lib.training.config import CHECKPOINT, PENDING, PROGRESS, PROGRESS_FIELDS, STOP, TOP, TrainConfig
+from efold_lib.training.runlock import run_lock
 from efold_lib.validator import AsyncValidator, validation_numbers
 
 
@@ -77,7 +78,7 @@ def _write_progress(path: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
-def train(  # noqa: C901 - one loop: stages, epochs, validation and its two paths, checkpoints
+def train(
     cfg: TrainConfig,
     out_dir: str | Path,
     progress: bool = True,
@@ -89,10 +90,20 @@ def train(  # noqa: C901 - one loop: stages, epochs, validation and its two path
     ``max_minutes`` stops cleanly after the epoch that crosses that wall-clock budget (for staged runs); so does a
     :data:`STOP` file in ``out_dir``, which is removed when it is obeyed. ``keep_buffer_at_end`` writes the replay
     buffer also when ``cfg.epochs`` is reached (a recipe's stage that the next stage goes on from).
+
+    One process trains a folder at a time (:func:`efold_lib.training.runlock.run_lock`): a second one raises
+    :class:`~efold_lib.training.runlock.RunLockedError` before it reads or writes anything there.
     """
     cfg.validate()
-    th.set_num_threads(max(1, int(cfg.threads)))
     run_dir = Path(out_dir)
+    with run_lock(run_dir):
+        return _train(cfg, run_dir, progress, max_minutes, keep_buffer_at_end)
+
+
+def _train(  # noqa: C901 - one loop: stages, epochs, validation and its two paths, checkpoints
+    cfg: TrainConfig, run_dir: Path, progress: bool, max_minutes: float | None, keep_buffer_at_end: bool
+) -> RunResult:
+    th.set_num_threads(max(1, int(cfg.threads)))
     run_dir.mkdir(parents=True, exist_ok=True)
     venv = make_vec_env(cfg)
     model = build_model(cfg, venv)
