@@ -197,7 +197,11 @@ class RunStatus:
     @property
     def next_step(self) -> str:
         """What to run next: snapshot uncommitted epochs, resume, or nothing."""
-        snap = f"{self.command} --snapshot" if self.recipe else f"snapshot_run({self.name!r})"
+        snap = (
+            f"{self.command} --snapshot"
+            if self.recipe
+            else f'python -c "from efold_lib.staged import snapshot_run; snapshot_run({self.name!r})"'
+        )
         if self.local_epoch > self.committed_epoch:
             return f"commit epochs {self.committed_epoch + 1}-{self.local_epoch}: {snap}"
         if self.trainer is not None or self.finished:
