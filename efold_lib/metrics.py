@@ -36,6 +36,9 @@ function                              what                                      
                                       size x 100
 :func:`count_drops`                   trials in which the block left the palm         count
 :func:`drop_rate`                     their share of all trials                       fraction
+:func:`stall_mask`                    steps in a stall: for 1 s the goal is > 1 rad   bool per step
+                                      from the block, which spans < 0.25 rad
+:func:`stall_count`                   separate stalls                                 count
 ====================================  ==============================================  ==================
 
 **Step responses.** For :func:`step_metrics` and friends the response is
@@ -74,6 +77,11 @@ __all__ = [
     "phase_difference",
     "saturation_pct",
     "settling_time",
+    "stall_count",
+    "stall_mask",
+    "STALL_GAP",
+    "STALL_MIN_STEPS",
+    "STALL_STILL",
     "step_metrics",
     "steady_state_error_pct",
     "total_energy",
@@ -81,6 +89,7 @@ __all__ = [
     "wrap_angle",
     "wrapped_error",
     "wrapped_mse",
+    "wilson_interval",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -393,7 +402,73 @@ def drop_rate(dropped: ArrayLike) -> float:
     return float(np.mean(d)) if d.size else math.nan
 
 
+# --------------------------------------------------------------------------- stalls
+STALL_GAP: float = 1.0
+"""A stall's goal gap (rad): the goal is farther than this from the block at every step of the window."""
+STALL_STILL: float = 0.25
+"""A stall's stillness (rad): the block's angle spans less than this over the window."""
+STALL_MIN_STEPS: int = 25
+"""A stall's window (steps; 25 steps = 1 s)."""
+
+
+def stall_mask(
+    angle: ArrayLike,
+    goal: ArrayLike,
+    gap: float = STALL_GAP,
+    still: float = STALL_STILL,
+    min_steps: int = STALL_MIN_STEPS,
+) -> NDArray[np.bool_]:
+    """Which steps lie in a stall: a window of ``min_steps`` steps in which ``|wrap(angle - goal)| > gap`` rad at
+    every step while the block's (continuous) ``angle`` spans less than ``still`` rad. The block is held still far
+    from a goal it should be turning to. Boolean, the shape of the broadcast inputs; all ``False`` when there are
+    fewer than ``min_steps`` steps."""
+    a, g = np.broadcast_arrays(_f64(angle, "angle"), _f64(goal, "goal"))
+    m = int(min_steps)
+    if m < 2 or not (gap > 0 and still > 0):
+        raise ValueError(f"stall_mask needs min_steps >= 2 and gap, still > 0, got {min_steps!r}, {gap!r}, {still!r}")
+    n = a.shape[-1]
+    if n < m:
+        return np.zeros(a.shape, dtype=bool)
+    far = np.abs(wrapped_error(a, g)) > gap
+    win_a = np.lib.stride_tricks.sliding_window_view(a, m, axis=-1)
+    starts = np.lib.stride_tricks.sliding_window_view(far, m, axis=-1).all(axis=-1)
+    starts &= (win_a.max(axis=-1) - win_a.min(axis=-1)) < still  # (..., n - m + 1): windows that are stalls
+    # a step is covered when one of the windows starting in (t - m, t] is a stall
+    c = np.concatenate([np.zeros((*a.shape[:-1], 1)), np.cumsum(starts, axis=-1)], axis=-1)
+    t = np.arange(n)
+    hi = c[..., np.minimum(t, n - m) + 1]
+    lo = c[..., np.maximum(t - m + 1, 0)]
+    return (hi - lo) > 0
+
+
+def stall_count(mask: ArrayLike) -> NDArray[np.int64]:
+    """Stalls (separate runs of ``True``) along the last axis of a :func:`stall_mask`."""
+    s = np.asarray(mask, dtype=bool)
+    rises = s[..., 1:] & ~s[..., :-1]
+    return (np.count_nonzero(rises, axis=-1) + s[..., 0]).astype(np.int64)
+
+
 # --------------------------------------------------------------------------- uncertainty of a mean over tests
+def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval ``(low, high)`` of a proportion ``successes / trials`` (``(nan, nan)`` for no
+    trials): a share of sessions with an event, where the normal approximation fails near 0 and 1."""
+    k, n = int(successes), int(trials)
+    if n < 0 or not 0 <= k <= max(n, 0):
+        raise ValueError(f"need 0 <= successes <= trials, got {successes!r} of {trials!r}")
+    if not 0.0 < float(level) < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if n == 0:
+        return math.nan, math.nan
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(0.5 + float(level) / 2.0)
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (0.0 if k == 0 else mid - half), (1.0 if k == n else mid + half)
+
+
 def bootstrap_mean_ci(
     values: ArrayLike, level: float = 0.95, resamples: int = 10_000, seed: int = 0
 ) -> tuple[float, float]:

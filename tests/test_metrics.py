@@ -242,3 +242,51 @@ def test_bootstrap_mean_ci_covers_the_mean_and_narrows_with_more_tests():
         M.bootstrap_mean_ci([0.1, math.nan])
     with pytest.raises(ValueError, match="level"):
         M.bootstrap_mean_ci([0.1, 0.2], level=1.0)
+
+
+def _stall_session(hold_steps: int, start: int = 50, n: int = 250) -> tuple[np.ndarray, np.ndarray]:
+    """A goal that jumps 2 rad at ``start``; the block holds still for ``hold_steps`` steps, then follows."""
+    goal = np.where(np.arange(n) >= start, 2.0, 0.0)
+    block = np.zeros(n)
+    block[start + hold_steps :] = 2.0
+    block[start : start + hold_steps] = 0.01 * np.sin(np.arange(hold_steps))  # jitter well under 0.25 rad
+    return block, goal
+
+
+def test_a_block_held_still_far_from_its_goal_for_a_second_is_one_stall() -> None:
+    block, goal = _stall_session(40)
+    mask = M.stall_mask(block, goal)
+    assert M.stall_count(mask) == 1 and int(mask.sum()) == 40
+    assert mask[50] and mask[89] and not mask[49] and not mask[90]
+    short = M.stall_mask(*_stall_session(24))  # under 1 s: not a stall
+    assert M.stall_count(short) == 0 and not short.any()
+
+
+def test_a_lagging_but_turning_block_and_a_whole_turn_away_are_not_stalls() -> None:
+    t = np.arange(300)
+    goal = 0.1 * t  # 2.5 rad/s
+    assert not M.stall_mask(goal - 1.5, goal).any()  # 1.5 rad behind, but turning: not still
+    assert not M.stall_mask(np.zeros(300), np.full(300, 2 * np.pi)).any()  # the same angle a turn away
+    assert M.stall_mask(np.zeros(300), np.full(300, 2 * np.pi + 1.2)).all()  # 1.2 rad away, wrapped
+
+
+def test_stalls_are_counted_separately_and_batched() -> None:
+    b1, g1 = _stall_session(30, start=20)
+    b2, g2 = _stall_session(30, start=150)
+    block = np.where(np.arange(250) < 120, b1, b2 - 2.0 + b1)
+    goal = np.where(np.arange(250) < 120, g1, g2 - 2.0 + g1)
+    assert M.stall_count(M.stall_mask(block, goal)) == 2
+    batch = M.stall_mask(np.stack([block, goal]), np.stack([goal, goal]))
+    assert batch.shape == (2, 250) and M.stall_count(batch).tolist() == [2, 0]
+    assert not M.stall_mask(block[:10], goal[:10]).any()  # shorter than a window
+    with pytest.raises(ValueError):
+        M.stall_mask(block, goal, min_steps=1)
+
+
+def test_wilson_interval_matches_known_values() -> None:
+    assert M.wilson_interval(0, 20) == pytest.approx((0.0, 0.16112), abs=1e-5)
+    assert M.wilson_interval(10, 20) == pytest.approx((0.29930, 0.70070), abs=1e-5)
+    assert M.wilson_interval(20, 20)[1] == 1.0
+    assert all(math.isnan(x) for x in M.wilson_interval(0, 0))
+    with pytest.raises(ValueError):
+        M.wilson_interval(3, 2)

@@ -557,6 +557,13 @@ def test_session_metrics_latency_of_a_delayed_sine():
     assert m["latency_steps"] == pytest.approx(3.0, abs=0.05)
     assert m["latency_s"] == pytest.approx(0.12, abs=0.002)
     assert m["saturation_pct"] == 0.0 and m["mse"] > 0
+    assert (m["stalls"], m["stall_s"]) == (0, 0.0)  # a lag of 3 steps on a 1 rad sine never stalls
+    held, jumped = angle.copy(), goal.copy()
+    jumped[100:160] += 2.0  # the goal jumps 2 rad away for 2.4 s ...
+    held[100:160] = held[100]  # ... and the block holds still
+    m = session_metrics(jumped, held, np.zeros((400, 20)), true_angle=jumped)
+    assert m["stalls"] == 1 and m["stall_s"] == pytest.approx(2.4)
+    assert 0.8 * m["mse_operator"] < m["mse_operator_stalled"] < m["mse_operator"]  # the stall is most of the error
 
 
 def test_sensor_sources_on_the_stand_in():

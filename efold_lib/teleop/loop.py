@@ -138,7 +138,9 @@ def session_metrics(
 ) -> dict[str, float]:
     """Tracking numbers of a session: ``mse`` (rad^2, block vs goal sent), ``mse_operator`` (block vs the operator's
     true angle, when known), ``saturation_pct``, ``latency_steps``/``latency_s`` (phase lag of the block behind the
-    goal at the goal's dominant frequency, positive = lag) and ``latency_operator_*`` (behind the operator).
+    goal at the goal's dominant frequency, positive = lag), ``latency_operator_*`` (behind the operator), and
+    ``stalls`` / ``stall_s`` (spans where the block held still far from the goal sent, :func:`metrics.stall_mask`)
+    and ``mse_operator_stalled`` (the part of ``mse_operator`` that those steps contribute).
 
     Uses :mod:`efold_lib.metrics` (wrapped MSE, FFT phase latency, saturation).
     """
@@ -153,14 +155,19 @@ def session_metrics(
     lat = float(-M.latency_steps(angle, goal)) if n >= 8 else math.nan
     out["latency_steps"] = lat
     out["latency_s"] = lat * dt
+    stalled = M.stall_mask(angle, goal) if n else np.zeros(0, dtype=bool)
+    out["stalls"] = int(M.stall_count(stalled)) if n else 0
+    out["stall_s"] = float(np.count_nonzero(stalled) * dt)
     if true_angle is not None and np.asarray(true_angle).size == n and n and np.all(np.isfinite(true_angle)):
         tr = np.asarray(true_angle, dtype=np.float64)
         out["mse_operator"] = float(M.wrapped_mse(angle, tr))
+        out["mse_operator_stalled"] = float(np.mean(np.where(stalled, M.wrapped_error(angle, tr) ** 2, 0.0)))
         lo = float(-M.latency_steps(angle, tr)) if n >= 8 else math.nan
         out["latency_operator_steps"] = lo
         out["latency_operator_s"] = lo * dt
     else:
         out["mse_operator"] = out["latency_operator_steps"] = out["latency_operator_s"] = math.nan
+        out["mse_operator_stalled"] = math.nan
     return out
 
 
