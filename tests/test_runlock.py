@@ -85,7 +85,7 @@ def test_a_reused_pid_is_not_the_trainer_but_another_hosts_lock_counts(tmp_path,
         assert lock_holder(run) is None
     _lock_for(run, 1, host="another-host")
     assert lock_holder(run)["host"] == "another-host"
-    with pytest.raises(RunLockedError, match="another-host"):
+    with pytest.raises(RunLockedError, match=r"another-host.*if that process is gone, delete"):
         with run_lock(run):
             pass
 

@@ -101,6 +101,7 @@ def run_lock(run_dir: str | os.PathLike[str]) -> Iterator[dict[str, Any]]:
         raise RunLockedError(
             f"{run_dir} is being trained by process {holder['pid']} on {holder.get('host')} since "
             f"{holder.get('since')}; touch {Path(run_dir) / 'STOP'} to stop it after its epoch"
+            + (f" (if that process is gone, delete {path})" if holder.get("host") != me["host"] else "")
         )
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     path.unlink(missing_ok=True)  # stale
