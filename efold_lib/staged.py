@@ -192,6 +192,8 @@ class RunStatus:
             return "finished"
         if self.local_epoch >= self.committed_epoch and self.local_epoch > 0:
             return "resumes here " + ("with its replay buffer" if self.buffer_transitions else "with an empty buffer")
+        if self.local_epoch > 0:  # train_recipe resumes a local checkpoint; the repository's newer one is not used
+            return f"behind the repository here (epoch {self.local_epoch}): move runs/{self.name} aside to resume"
         return "resumes from the repository with an empty buffer"
 
     @property
@@ -206,6 +208,8 @@ class RunStatus:
             return f"commit epochs {self.committed_epoch + 1}-{self.local_epoch}: {snap}"
         if self.trainer is not None or self.finished:
             return "-"
+        if 0 < self.local_epoch < self.committed_epoch:
+            return f"mv runs/{self.name} runs/{self.name}.old && {self.command}"
         return self.command
 
     def to_json(self) -> dict[str, Any]:

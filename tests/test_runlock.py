@@ -143,3 +143,28 @@ def test_runs_cli_prints_the_table_and_json_and_refuses_an_unknown_run(tmp_path,
     assert main(["runs", "no-such-run"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no-such-run" in err
+
+
+def test_a_local_run_behind_the_repository_says_to_move_it_aside():
+    from efold_lib.staged import RunStatus
+
+    cmd = "python -m efold_lib train --recipe paper-sparse --seed 3"
+    base = dict(
+        name="paper-sparse-seed3",
+        recipe="paper-sparse",
+        seed=3,
+        target_epochs=200,
+        buffer_transitions=None,
+        stale_buffer_step=None,
+        trainer=None,
+        stop_pending=False,
+        minutes_since_write=None,
+        command=cmd,
+    )
+    behind = RunStatus(committed_epoch=95, local_epoch=62, **base)
+    assert behind.state.startswith("behind the repository here (epoch 62)")
+    assert behind.next_step == f"mv runs/paper-sparse-seed3 runs/paper-sparse-seed3.old && {cmd}"
+    fresh = RunStatus(committed_epoch=95, local_epoch=0, **base)
+    assert fresh.state == "resumes from the repository with an empty buffer" and fresh.next_step == cmd
+    done = RunStatus(committed_epoch=200, local_epoch=200, **base)
+    assert done.finished and done.state == "finished" and done.next_step == "-"
