@@ -366,7 +366,14 @@ def test_notebook_05_live_app_in_a_real_browser(lab_and_browser):
             samples.append(_status(page))
         held = sum("HOLD" in t for t in samples)
         assert held <= 30, f"HOLD in {held} of 40 samples with the browser camera streaming: {samples[-1]}"
-        assert abs(block - MARKER_HOLD) < 0.2, f"block {block:+.3f} rad, marker {MARKER_HOLD:+.3f} rad: {text}"
+        # the block follows the marker: within 0.2 rad, usually by 3 s after the stream began (printed above); on a
+        # machine loaded by other work the fresh frames come slower and the loop holds more, so the test waits for
+        # it (what it checks is that the camera drives the block there, not how fast a loaded machine does)
+        _until(
+            lambda: abs(_block(_status(page)) - MARKER_HOLD) < 0.2,
+            20,
+            f"the block did not follow the marker ({MARKER_HOLD:+.3f} rad); at 3 s: {text}",
+        )
     with step("stop"):
         page.locator(".widget-button", has_text=re.compile(r"^\s*Reset\s*$")).first.click()
     page.close()
