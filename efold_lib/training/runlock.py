@@ -8,6 +8,10 @@ and a PID that the system has since given to another process does not count as t
 second trainer stop before it touches anything, with :class:`RunLockedError`.
 
 :func:`lock_holder` answers "is this run being trained right now?" (``python -m efold_lib runs`` uses it).
+
+A limit: the lock is a record checked by PID, not a kernel lock. Two trainers started in the same instant on a
+folder whose lock is *stale* could both take it over (with no lock file there, the exclusive create lets only one
+in). ``fcntl.flock`` would close that gap, at the cost of telling a live holder apart only from inside its host.
 """
 
 from __future__ import annotations
