@@ -17,6 +17,7 @@ committed and on this machine, whether a resume here keeps the replay buffer, th
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -27,7 +28,7 @@ from typing import Any
 from efold_lib.common import replace_dir
 from efold_lib.paths import DATA_DIR, REPO_DIR, TRAINING_DIR
 from efold_lib.recipes import Recipe, config, load_recipe
-from efold_lib.training.config import CHECKPOINT, PROGRESS, REPLAY, STOP
+from efold_lib.training.config import CHECKPOINT, PROGRESS, STOP
 from efold_lib.training.runlock import lock_holder, run_lock
 
 RUNS_DIR: Path = REPO_DIR / "runs"
@@ -37,13 +38,17 @@ CHECKPOINTS_DIR: Path = DATA_DIR / "checkpoints"
 _CARRIED = ("checkpoint.pt", "progress.csv", "config.json")
 
 
-def _epoch_of(run_dir: Path) -> int:
+def _state_of(run_dir: Path) -> dict[str, Any] | None:
+    """The training state (epoch, env steps, ...) of a run folder's newest loadable checkpoint, or ``None``."""
     from efold_lib.train import load_checkpoint
 
     payload = load_checkpoint(run_dir)
-    if payload is None:
-        return 0
-    return int(json.loads(payload["state"])["epoch"])
+    return None if payload is None else json.loads(payload["state"])
+
+
+def _epoch_of(run_dir: Path) -> int:
+    state = _state_of(run_dir)
+    return 0 if state is None else int(state["epoch"])
 
 
 def seed_from_data(run_dir: Path, name: str, checkpoints: Path = CHECKPOINTS_DIR) -> bool:
@@ -213,29 +218,18 @@ class RunStatus:
         return self.command
 
     def to_json(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        return {**out, "epoch": self.epoch, "finished": self.finished, "state": self.state, "next": self.next_step}
-
-
-def _buffer_at(run_dir: Path) -> tuple[int, int] | None:
-    """(env steps it was written at, transitions) of a run's replay buffer file, reading only its header array."""
-    import zipfile
-
-    import numpy as np
-
-    path = run_dir / REPLAY
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = [int(x) for x in z["meta"]]
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-        return None
-    return meta[0], (meta[1] if meta[4] else meta[3])
+        return {
+            **dataclasses.asdict(self),
+            "epoch": self.epoch,
+            "finished": self.finished,
+            "state": self.state,
+            "next": self.next_step,
+        }
 
 
 def _status_of(name: str, runs_root: Path, checkpoints: Path) -> RunStatus:
-    from efold_lib.train import TrainConfig, load_checkpoint
+    from efold_lib.train import TrainConfig
+    from efold_lib.training.checkpoints import replay_buffer_header
     from efold_lib.training.loop import regenerate_command
 
     local, committed = runs_root / name, checkpoints / name
@@ -253,10 +247,10 @@ def _status_of(name: str, runs_root: Path, checkpoints: Path) -> RunStatus:
             target = int(cfg.overrides.get("epochs", load_recipe(cfg.recipe).settings["epochs"]))
         except ValueError:
             pass
-    payload = load_checkpoint(local)
-    local_epoch = 0 if payload is None else int(json.loads(payload["state"])["epoch"])
-    buf = _buffer_at(local)
-    steps = None if payload is None else int(json.loads(payload["state"])["env_steps"])
+    state = _state_of(local)
+    local_epoch = 0 if state is None else int(state["epoch"])
+    steps = None if state is None else int(state["env_steps"])
+    buf = replay_buffer_header(local)
     curve = local / PROGRESS
     return RunStatus(
         name=name,

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from efold_lib.common import atomic_write
+from efold_lib.common import DT, atomic_write
 from efold_lib.metrics import STALL_GAP, STALL_MIN_STEPS, STALL_STILL, wilson_interval
 from efold_lib.paths import RESULTS_DIR
 
@@ -80,7 +80,7 @@ def stall_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
     head = [
         "# Stalls in teleoperation sessions",
         "",
-        f"A stall: at least {STALL_MIN_STEPS} steps ({STALL_MIN_STEPS * 0.04:g} s) in which the goal sent is more "
+        f"A stall: at least {STALL_MIN_STEPS} steps ({STALL_MIN_STEPS * DT:g} s) in which the goal sent is more "
         f"than {STALL_GAP:g} rad from the block while the block spans less than {STALL_STILL:g} rad "
         "(`efold_lib.metrics.stall_mask`). MSE against the operator's true angle, rad². Interval: Wilson 95 %.",
         "",

@@ -174,6 +174,22 @@ def save_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> Path:
     return final
 
 
+def replay_buffer_header(run_dir: Path) -> tuple[int, int] | None:
+    """``(env_steps it was written at, transitions it holds)`` of ``run_dir/replay_buffer.npz``, read from its
+    ``meta`` array alone (:func:`save_replay_buffer`); ``None`` when there is no readable file."""
+    import zipfile
+
+    path = Path(run_dir) / REPLAY
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            env_steps, size, _, pos, full = (int(x) for x in z["meta"][:5])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+    return env_steps, (size if full else pos)
+
+
 def load_replay_buffer(run_dir: Path, model: Any, env_steps: int) -> int:
     """Restore ``run_dir/replay_buffer.npz`` into the model's buffer; returns the transitions restored (0: none).
 
