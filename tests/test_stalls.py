@@ -66,3 +66,54 @@ def test_every_table_iv_session_records_its_stalls():
         assert 0.0 <= t["mse_operator_stalled"] <= t["mse_operator"] and not math.isnan(t["mse_operator"])
     (row,) = stall_rows(res)
     assert row["sessions"] == 2
+
+
+def _run(mses, seed=100, remedy=None, extra=None):
+    cfg = {"tests": len(mses), "seed": seed, "seconds": 30.0, "sensors": ["imu"], "auto_lead": True, "lead_s": 0.0}
+    cfg.update(remedy or {})
+    tests = [
+        {**_session(m), "seed": seed + i, "dropped": False, "tipped": False, **(extra or {}).get(i, {})}
+        for i, m in enumerate(mses)
+    ]
+    return {"config": cfg, "cells": {"imu/best": {"tests": tests}}}
+
+
+def test_remedies_pair_with_the_same_operators_without_one():
+    from efold_lib.teleop.stalls import remedy_markdown, remedy_rows
+
+    ref = _run([0.02, 0.30, 0.04, 0.05], extra={3: {"dropped": True}})
+    rel = _run([0.02, 0.05, 0.03, 0.05], remedy={"stall_release": 0.8}, extra={1: {"stall_releases": 2}})
+    leash = _run([0.03, 0.25, 0.04, 0.06], remedy={"leash": 1.5}, extra={0: {"leashed_steps": 4}, 2: {"tipped": True}})
+    other = _run([0.9, 0.9, 0.9, 0.9], seed=0, remedy={"leash": 1.5})  # other operators: no reference, skipped
+    rows = remedy_rows({"ref.json": ref, "rel.json": rel, "leash.json": leash, "other.json": other})
+    by = {r["source"]: r for r in rows}
+    assert set(by) == {"rel.json", "leash.json"} and by["rel.json"]["reference"] == "ref.json"
+    r = by["rel.json"]
+    assert r["setting"] == "auto, release 0.8 rad" and r["sessions"] == 4
+    assert r["mean_change"] == pytest.approx((0.0 - 0.25 - 0.01 + 0.0) / 4)
+    assert (r["better"], r["worse"], r["failures"], r["failures_reference"]) == (2, 0, 0, 1)
+    assert (r["acted"], r["stall_releases"]) == (1, 2)
+    lo, hi = r["ci"]
+    assert lo < r["mean_change"] < hi <= 0.0  # no resample can rise above no change
+    assert (by["leash.json"]["acted"], by["leash.json"]["failures"]) == (1, 1)
+    assert by["leash.json"]["setting"] == "auto, leash 1.5 rad"
+    md = remedy_markdown(rows)
+    assert "| rel.json | ref.json | imu | best | auto, release 0.8 rad | 4 | -0.0650 |" in md
+
+
+def test_table_iv_with_the_stall_release_records_it(tmp_path):
+    from efold_lib.cli import main
+    from efold_lib.teleop.measure import table_iv, table_iv_path
+
+    assert table_iv_path(0.0, 0.0, True, 0.8).name == "table4_telemanipulation_leadauto_release0.8.json"
+    assert table_iv_path(0.0, 1.5, False, 0.8).name == "table4_telemanipulation_leash1.5_release0.8.json"
+    out = tmp_path / "rel.json"
+    args = ["teleop-table", "--tests", "2", "--seconds", "2", "--sensors", "imu", "--policies", "zero"]
+    assert main([*args, "--auto-lead", "--stall-release", "0.8", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["config"]["stall_release"] == 0.8
+    assert all(isinstance(t["stall_releases"], int) for t in res["cells"]["imu/zero"]["tests"])
+    with pytest.raises(ValueError, match=r"cannot merge.*stall_release 0.8 .asked 0.0"):
+        table_iv(tests=2, seconds=2.0, sensors=("imu",), policies=("zero",), out=out, merge=True, auto_lead=True)
+    with pytest.raises(ValueError, match="stall_release"):
+        table_iv(tests=1, seconds=1.0, sensors=("imu",), policies=("zero",), out=None, stall_release=-1.0)

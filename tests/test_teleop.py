@@ -363,6 +363,67 @@ def test_goal_leash_keeps_the_goal_near_the_block_on_the_operator_side():
     assert SafetyLayer(blend_s=0.0).update(4.0, 0.0, 0.0).leashed is False  # off by default
 
 
+def test_stall_release_acts_only_after_a_stall_and_ends_when_the_goal_is_close():
+    """The operator jumps 2.5 rad ahead of a block that does not move: with the release the goal sent stays where
+    the operator is for the stall's 25 steps, then comes back within the release's radius of the block, and the
+    release ends once the operator's goal is that close again. Without it the goal stays 2.5 rad away."""
+    from efold_lib.metrics import STALL_MIN_STEPS
+
+    plain = SafetyLayer(max_rate=None, blend_s=0.0)
+    s = SafetyLayer(max_rate=None, blend_s=0.0, stall_release=0.8)
+    for layer in (plain, s):
+        layer.update(0.0, 0.0, 0.0)
+    outs = [s.update(2.5, k * DT, 0.0) for k in range(1, 40)]
+    ref = [plain.update(2.5, k * DT, 0.0) for k in range(1, 40)]
+    assert all(o.goal == pytest.approx(2.5) and not o.released for o in ref)
+    # the watch sees the goals sent from step 1 on: the window is full, and the release starts, at step 26
+    first = next(i for i, o in enumerate(outs) if o.released)
+    assert first == STALL_MIN_STEPS and all(o.goal == pytest.approx(2.5) for o in outs[:first])
+    assert all(o.released and o.goal == pytest.approx(0.8) for o in outs[first:])
+    assert any("stall release" in e for e in outs[first].events)
+    assert s.stall_releases == 1 and s.released_steps == len(outs) - first
+    assert s.summary()["stall_releases"] == 1
+    # the block turns to 0.5 and the operator comes back to 1.0: within 0.8 of the block, the release ends
+    back = s.update(1.0, 40 * DT, 0.5)
+    assert not back.released and back.goal == pytest.approx(1.0) and s.stall_releases == 1
+    # a block that follows its goal never stalls, however far the operator went
+    f = SafetyLayer(max_rate=3.0, blend_s=0.0, stall_release=0.8)
+    goal = 0.0
+    for k in range(100):
+        goal = f.update(3.0 * math.sin(0.5 * k * DT) + 2.0 * (k > 10), k * DT, goal).goal
+    assert f.stall_releases == 0 and f.released_steps == 0
+
+
+def test_stall_release_rate_limit_hold_and_wraparound():
+    # the rate limit bounds the goal's way back to the block
+    r = SafetyLayer(max_rate=2.0, blend_s=0.0, stall_release=0.5)
+    r.update(0.0, 0.0, 0.0)
+    goals = [r.update(3.0, k * DT, 0.0).goal for k in range(1, 80)]
+    assert np.abs(np.diff(goals)).max() <= 2.0 * DT + 1e-12
+    assert r.stall_releases == 1 and goals[-1] == pytest.approx(0.5)
+    # HOLD forgets the watched steps: a stale gap in the middle of a would-be stall starts the count again
+    h = SafetyLayer(max_rate=None, blend_s=0.0, stall_release=0.8)
+    h.update(0.0, 0.0, 0.0)
+    for k in range(1, 20):
+        h.update(2.5, k * DT, 0.0)
+    for k in range(20, 25):
+        h.update(None, k * DT, 0.0, fresh=False)
+    outs = [h.update(2.5, k * DT, 0.0) for k in range(25, 50)]
+    assert not any(o.released for o in outs) and h.stall_releases == 0
+    # the gap is wrapped: an operator a full turn ahead of a still block is not far from it
+    w = SafetyLayer(max_rate=None, blend_s=0.0, stall_release=0.8)
+    w.update(0.0, 0.0, 0.0)
+    for k in range(1, 60):
+        w.update(2 * math.pi * min(1.0, k / 10), k * DT, 0.05)
+    assert w.stall_releases == 0
+
+
+@pytest.mark.parametrize("bad", [-0.5, math.nan, math.inf, "1"])
+def test_stall_release_setting_is_checked(bad):
+    with pytest.raises(ValueError, match="stall_release"):
+        SafetyLayer(stall_release=bad)
+
+
 @pytest.mark.parametrize("bad", [-0.5, math.nan, math.inf, "1"])
 def test_goal_leash_setting_is_checked(bad):
     with pytest.raises(ValueError, match="leash"):

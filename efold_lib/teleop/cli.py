@@ -74,6 +74,14 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         "SafetyConfig.leash)",
     )
     p.add_argument(
+        "--stall-release",
+        type=_nonneg_float,
+        default=0.0,
+        metavar="R",
+        help="stall release: after a stall the goal sent is held within R rad of the block until it is that close "
+        "again (default 0: off; see SafetyConfig.stall_release)",
+    )
+    p.add_argument(
         "--keep-seconds",
         type=_positive_float,
         default=600.0,
@@ -111,17 +119,25 @@ def add_cli_commands(sub: argparse._SubParsersAction) -> None:
         help="goal leash (rad) of the safety layer in every test (default 0: off)",
     )
     q.add_argument(
+        "--stall-release",
+        type=_nonneg_float,
+        default=0.0,
+        metavar="R",
+        help="stall release (rad) of the safety layer in every test (default 0: off; SafetyConfig.stall_release)",
+    )
+    q.add_argument(
         "--out",
         type=Path,
         default=None,
         help="JSON file (default data/results/table4_telemanipulation.json, "
-        "table4_telemanipulation_lead<S>[_leash<R>].json with --lead/--leash, _leadauto with --auto-lead)",
+        "table4_telemanipulation_lead<S>[_leash<R>][_release<R>].json with --lead/--leash/--stall-release, "
+        "_leadauto with --auto-lead)",
     )
     q.add_argument(
         "--merge",
         action="store_true",
-        help="re-measure only --policies in the existing JSON (same tests, seconds, seed, sensors, lead and "
-        "leash) and keep its other rows",
+        help="re-measure only --policies in the existing JSON (same tests, seconds, seed, sensors, lead, "
+        "leash and release) and keep its other rows",
     )
     q.add_argument(
         "--markdown-only",
@@ -156,7 +172,13 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
             csv=args.csv,
             log=args.log,
             device=args.device,
-            safety=SafetyLayer(max_rate=args.max_rate, lead_s=args.lead, leash=args.leash, auto_lead=args.auto_lead),
+            safety=SafetyLayer(
+                max_rate=args.max_rate,
+                lead_s=args.lead,
+                leash=args.leash,
+                auto_lead=args.auto_lead,
+                stall_release=args.stall_release,
+            ),
             max_records=max(1, int(round(args.keep_seconds / 0.04))),
         )
     except SourceError as exc:
@@ -218,10 +240,11 @@ def _cmd_table(args: argparse.Namespace) -> int:
             sensors=args.sensors,
             policies=args.policies,
             seed=args.seed,
-            out=args.out or table_iv_path(args.lead, args.leash, args.auto_lead),
+            out=args.out or table_iv_path(args.lead, args.leash, args.auto_lead, args.stall_release),
             lead_s=args.lead,
             leash=args.leash,
             auto_lead=args.auto_lead,
+            stall_release=args.stall_release,
             merge=args.merge,
             progress=lambda s: print(s, file=sys.stderr, flush=True),
         )

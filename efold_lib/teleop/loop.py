@@ -584,6 +584,8 @@ class TeleopLoop:
                 "switches": int(s.switches),
                 "rate_limited_steps": int(s.limited_steps),
                 "leashed_steps": int(s.leashed_steps),
+                "stall_releases": int(s.stall_releases),
+                "released_steps": int(s.released_steps),
                 "estop": bool(s.estopped),
                 "stopped_reason": self.stopped_reason,
             }

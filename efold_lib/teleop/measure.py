@@ -51,14 +51,15 @@ PAPER_BEST_HUMAN_ONLINE_MSE: float | None = _PAPER.table4.get("dense+camera", {}
 ``../shared/paper/efold-tables.json`` (``None`` when that file is absent)."""
 
 
-def table_iv_path(lead_s: float = 0.0, leash: float = 0.0, auto_lead: bool = False) -> Path:
-    """Where :func:`table_iv` writes by default: ``table4_telemanipulation.json``, or with a command prediction
-    and/or a goal leash ``table4_telemanipulation_lead<S>[_leash<R>].json`` (``_lead0.16``, ``_lead0.16_leash1.5``;
-    the self-tuning lead: ``_leadauto``)."""
-    if not lead_s and not leash and not auto_lead:
+def table_iv_path(lead_s: float = 0.0, leash: float = 0.0, auto_lead: bool = False, stall_release: float = 0.0) -> Path:
+    """Where :func:`table_iv` writes by default: ``table4_telemanipulation.json``, or with a command prediction,
+    a goal leash and/or a stall release ``table4_telemanipulation_lead<S>[_leash<R>][_release<R>].json``
+    (``_lead0.16``, ``_lead0.16_leash1.5``; the self-tuning lead: ``_leadauto``)."""
+    if not lead_s and not leash and not auto_lead and not stall_release:
         return TABLE_IV_DEFAULT
     lead = "_leadauto" if auto_lead else (f"_lead{float(lead_s):g}" if lead_s else "")
     tail = lead + (f"_leash{float(leash):g}" if leash else "")
+    tail += f"_release{float(stall_release):g}" if stall_release else ""
     return RESULTS_DIR / f"table4_telemanipulation{tail}.json"
 
 
@@ -161,6 +162,7 @@ def table_iv(
     leash: float = 0.0,
     merge: bool = False,
     auto_lead: bool = False,
+    stall_release: float = 0.0,
 ) -> dict[str, Any]:
     """The paper's Table IV (telemanipulation part) measured with the stand-in operator.
 
@@ -173,13 +175,15 @@ def table_iv(
     prediction (:attr:`SafetyConfig.lead_s`; 0, the default, is off); with a lead the goal sent runs ahead of the
     operator, so ``mse_operator`` (block vs the operator's true angle) is the number to compare. ``leash``: the
     goal leash (:attr:`SafetyConfig.leash`, rad; 0 is off). ``auto_lead``: the self-tuning lead
-    (:attr:`SafetyConfig.auto_lead`; each test records its final estimate as ``auto_lead_s``). ``merge``:
+    (:attr:`SafetyConfig.auto_lead`; each test records its final estimate as ``auto_lead_s``). ``stall_release``:
+    the goal held near the block after a stall (:attr:`SafetyConfig.stall_release`, rad; 0 is off). ``merge``:
     re-measure only ``policies`` in an existing
-    ``out`` made with the same tests, seconds, seed, sensors, lead and leash; its other cells are kept, and
+    ``out`` made with the same tests, seconds, seed, sensors, lead, leash and release; its other cells are kept, and
     ``"remeasured"`` records when each re-run policy was measured (a mismatched file is an error, never mixed in).
     """
-    SafetyConfig(lead_s=lead_s, leash=leash, auto_lead=auto_lead)  # a bad setting fails here, before any policy loads
-    previous = _mergeable(out, tests, seconds, seed, sensors, lead_s, leash, auto_lead) if merge else None
+    settings = {"lead_s": lead_s, "leash": leash, "auto_lead": auto_lead, "stall_release": stall_release}
+    SafetyConfig(**settings)  # a bad setting fails here, before any policy loads
+    previous = _mergeable(out, tests, seconds, seed, sensors, **settings) if merge else None
     from efold_lib.env import make_env
     from efold_lib.policies import PolicyLoadError
 
@@ -205,7 +209,7 @@ def table_iv(
                 for i in range(int(tests)):
                     op = StandInOperator(seed=seed + i)
                     src = make_source(sensor, op, seed=seed + i)
-                    safety = SafetyLayer(lead_s=lead_s, leash=leash, auto_lead=auto_lead)
+                    safety = SafetyLayer(**settings)
                     loop = TeleopLoop(pol, src, env=env, seed=seed + i, safety=safety)
                     m = loop.run(seconds, realtime=False)
                     m.update({"policy": pol_name, "seed": seed + i})
@@ -249,6 +253,7 @@ def table_iv(
             "lead_s": float(lead_s),
             "leash": float(leash),
             "auto_lead": bool(auto_lead),
+            "stall_release": float(stall_release),
             "units": {
                 "mse": "rad^2 (block vs goal sent)",
                 "mse_operator": "rad^2 (block vs operator's true angle)",
@@ -322,6 +327,7 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             + (f" --lead {lead:g}" if lead else "")
             + (" --auto-lead" if auto else "")
             + (f" --leash {leash:g}" if leash else "")
+            + (f" --stall-release {_release(res):g}" if _release(res) else "")
             + f" --policies {' '.join(cfg['policies'])}` on {machine_label(res['machine'])}, {res['created']}, "
             f"{res.get('wall_s', math.nan):.0f} s; "
             f"operator and sensor seeds {cfg['seed']}..{cfg['seed'] + cfg['tests'] - 1}, the same in every row."
@@ -342,7 +348,8 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
         "the palm (*tipped*: tilted over 60 degrees for 0.2 s); its MSE covers the steps before.",
         "",
         "*95 % CI*: percentile bootstrap of the mean over the tests (metrics.bootstrap_mean_ci). Leash: the goal "
-        "sent stays this close to the block (SafetyConfig.leash; 0: off). Lead *auto*: the self-tuning lead "
+        "sent stays this close to the block (SafetyConfig.leash; 0: off); *release R*: after a stall it is held "
+        "within R rad of the block (SafetyConfig.stall_release). Lead *auto*: the self-tuning lead "
         "(SafetyConfig.auto_lead), with the mean over the tests of its final estimate (s) in brackets.",
         "",
         "| sensor | policy | lead (s) | leash (rad) | tests | MSE vs operator mean / median / worst | "
@@ -351,7 +358,7 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
         "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---|",
     ]
     for res in results:
-        _, leash, _ = _setting(res)
+        leash_cell = _leash_cell(res)
         for key, cell in res["cells"].items():
             sensor, policy = key.split("/", 1)
             tests = cell["tests"]
@@ -365,7 +372,7 @@ def table_iv_markdown(results: Sequence[dict[str, Any]]) -> str:
             tips = cell.get("tips", "n/a")  # tables from before the loop stopped on a turned-over block: not counted
             lo, hi = bootstrap_mean_ci(_finite([t.get("mse_operator") for t in tests]))
             lines.append(
-                f"| {sensor} | {policy} | {lead_cell} | {leash:g} | {len(tests)} | "
+                f"| {sensor} | {policy} | {lead_cell} | {leash_cell} | {len(tests)} | "
                 f"{op[0]:.4f} / {op[1]:.4f} / {op[2]:.3f} | {lo:.4f} - {hi:.4f} | {goal_mean:.4f} | "
                 f"{sat:.2f} | {cell['drops']} | {tips} | {lag:.3f} | {p50:.2f} / {p99:.2f} |"
             )
@@ -393,6 +400,7 @@ def _mergeable(
     lead_s: float,
     leash: float,
     auto_lead: bool = False,
+    stall_release: float = 0.0,
 ) -> dict[str, Any]:
     """The existing result in ``out`` that :func:`table_iv` may merge re-measured cells into."""
     if out is None or not Path(out).exists():
@@ -407,8 +415,10 @@ def _mergeable(
         "lead_s": float(lead_s),
         "leash": float(leash),
         "auto_lead": bool(auto_lead),
+        "stall_release": float(stall_release),
     }
     have = {**{k: cfg.get(k) for k in want}, **dict(zip(("lead_s", "leash", "auto_lead"), _setting(prev)))}
+    have["stall_release"] = _release(prev)
     if have != want:
         diff = ", ".join(f"{k} {have[k]!r} (asked {want[k]!r})" for k in want if have[k] != want[k])
         raise MergeError(f"cannot merge into {out}: it was measured with {diff}")
@@ -419,6 +429,18 @@ def _setting(res: dict[str, Any]) -> tuple[float, float, bool]:
     """``(lead_s, leash, auto_lead)`` of a :func:`table_iv` result (0 / off for a setting the result predates)."""
     cfg = res["config"]
     return float(cfg.get("lead_s", 0.0)), float(cfg.get("leash", 0.0)), bool(cfg.get("auto_lead", False))
+
+
+def _release(res: dict[str, Any]) -> float:
+    """The stall release (rad) of a :func:`table_iv` result (0 for a result that predates it)."""
+    return float(res["config"].get("stall_release", 0.0))
+
+
+def _leash_cell(res: dict[str, Any]) -> str:
+    """The leash column of the tables: the leash (rad), and the stall release when there is one."""
+    _, leash, _ = _setting(res)
+    release = _release(res)
+    return f"{leash:g}" + (f", release {release:g}" if release else "")
 
 
 def _lead_label(res: dict[str, Any], tests: Sequence[dict[str, Any]] | None = None) -> str:
@@ -436,11 +458,11 @@ def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     leash that also appears in a result with neither, with the same operator seeds, the per-seed change of the MSE
     against the operator (with minus without, rad^2): ``{sensor, policy, lead_s, leash, tests, mean_change, ci,
     better, worse}``. ``better``/``worse`` count the seeds whose MSE fell/rose."""
-    base = [r for r in results if _setting(r) == (0.0, 0.0, False)]
+    base = [r for r in results if _setting(r) == (0.0, 0.0, False) and not _release(r)]
     rows: list[dict[str, Any]] = []
     for res in results:
         lead, leash, auto = _setting(res)
-        if (lead, leash, auto) == (0.0, 0.0, False):
+        if (lead, leash, auto) == (0.0, 0.0, False) and not _release(res):
             continue
         for key, cell in res["cells"].items():
             ref = next((b["cells"][key] for b in base if key in b["cells"]), None)
@@ -460,6 +482,8 @@ def lead_effect(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                     "lead_s": lead,
                     "leash": leash,
                     "auto_lead": auto,
+                    "stall_release": _release(res),
+                    "leash_cell": _leash_cell(res),
                     "lead": _lead_label(res, cell["tests"]),
                     "tests": len(pairs),
                     "mean_change": float(d.mean()),
@@ -485,7 +509,7 @@ def _lead_effect_lines(results: Sequence[dict[str, Any]]) -> list[str]:
     ]
     for r in rows:
         lines.append(
-            f"| {r['sensor']} | {r['policy']} | {r['lead']} | {r['leash']:g} | {r['tests']} | "
+            f"| {r['sensor']} | {r['policy']} | {r['lead']} | {r['leash_cell']} | {r['tests']} | "
             f"{r['mean_change']:+.4f} | {r['ci'][0]:+.4f} to {r['ci'][1]:+.4f} | "
             f"{r['better']} / {r['worse']} |"
         )

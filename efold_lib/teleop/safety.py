@@ -27,6 +27,13 @@ refuses discontinuous or non-finite ones), for one z angle:
   side the operator went (a reference governor: the policy chases a carrot that moves ahead of the block instead of
   a goal far away). A goal nearly pi away is ambiguous to a policy that sees it as a quaternion: it may turn the
   long way round or stall between the two ways. Applied before the rate limit, off in HOLD and after an e-stop;
+* **stall release** (opt-in, ``stall_release > 0``): a leash that acts only after a stall. The layer watches its
+  own goals sent and the block; when the last :data:`~efold_lib.metrics.STALL_MIN_STEPS` goals (1 s) were all more
+  than :data:`~efold_lib.metrics.STALL_GAP` rad from the block while the block spanned less than
+  :data:`~efold_lib.metrics.STALL_STILL` rad (:func:`efold_lib.metrics.stall_mask`'s stall, seen causally), the
+  goal sent is held within ``stall_release`` rad of the block, on the operator's side, until the goal it would
+  send is that close again. It acts after the lead and the leash and before the rate limit; off in HOLD and after
+  an e-stop. ``stall_releases`` counts the stalls it acted on, ``released_steps`` the steps;
 * **goal rate** (:attr:`SafetyOutput.rate`, the eighth goal entry of a policy trained with ``goal_rate``): the
   rotational speed (rad/s) of the goal sent. While the goal follows the command it is the sensor's own rate when
   the source measures one (an IMU's gyro, passed as ``rate``), else the least-squares slope of the last
@@ -53,6 +60,7 @@ import numpy as np
 
 from efold_lib.common import MAX_LEAD
 from efold_lib.goals import DT
+from efold_lib.metrics import STALL_GAP, STALL_MIN_STEPS, STALL_STILL
 from efold_lib.teleop.lag import LagEstimator
 
 __all__ = ["SafetyConfig", "SafetyLayer", "SafetyOutput", "validate_command"]
@@ -108,6 +116,9 @@ class SafetyConfig:
     """Cap of the prediction's offset from the command (rad)."""
     leash: float = 0.0
     """Goal leash: the goal sent is at most this far from the block's angle (rad; 0: off)."""
+    stall_release: float = 0.0
+    """Stall release: after a stall the goal sent is held this close to the block until the goal is that close
+    again (rad; 0: off)."""
     auto_lead: bool = False
     """The command prediction tunes itself: its lead is the hand's lag behind the goal sent, estimated online
     (:class:`efold_lib.teleop.lag.LagEstimator`), starting from ``lead_s``."""
@@ -121,7 +132,7 @@ class SafetyConfig:
             or self.lead_window < 2
         ):
             raise ValueError(f"SafetyConfig.lead_window must be an integer >= 2, got {self.lead_window!r}")
-        for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead", "leash"):
+        for name in ("max_abs", "stale_after", "blend_s", "dt", "lead_s", "max_lead", "leash", "stall_release"):
             v = getattr(self, name)
             if not isinstance(v, numbers.Real) or not math.isfinite(float(v)) or float(v) < 0:
                 raise ValueError(f"SafetyConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -165,6 +176,8 @@ class SafetyOutput:
     """The goal leash held this step's goal back toward the block."""
     rate: float = 0.0
     """The goal's rotational speed (rad/s; see the module docstring's *goal rate*)."""
+    released: bool = False
+    """The stall release held this step's goal back toward the block."""
 
 
 class SafetyLayer:
@@ -213,6 +226,10 @@ class SafetyLayer:
         self.switches = 0
         self.limited_steps = 0
         self.leashed_steps = 0
+        self.stall_releases = 0
+        self.released_steps = 0
+        self._stall_watch: deque[tuple[float, float]] = deque(maxlen=STALL_MIN_STEPS)  # (goal sent, block) per step
+        self._releasing = False
         self.estops = 0
         self.events: list[tuple[float | None, str]] = []
         """All events so far as ``(t, text)``."""
@@ -238,6 +255,7 @@ class SafetyLayer:
             self.source = name
             self._cmd = None  # a new source has its own frame
             self._recent.clear()
+            self._end_release()
             self._transfer_pending = True
         return ev
 
@@ -252,6 +270,7 @@ class SafetyLayer:
             self.estops += 1
             self._event(ev, t, "estop")
         self._record_lag(None)  # a frozen goal says nothing about the hand's lag
+        self._end_release()
         return ev
 
     # ------------------------------------------------------------------ update
@@ -302,6 +321,7 @@ class SafetyLayer:
                 self._transfer_pending = True
             self._recent.clear()
             self._record_lag(None)  # the goal does not follow a command in HOLD
+            self._end_release()
             if not self._started:  # no data yet: the goal follows the block (HOLD = where the block is)
                 here, _ = validate_command(block_angle, math.inf)
                 if here is not None:
@@ -341,19 +361,20 @@ class SafetyLayer:
         if lead_s > 0 and len(self._recent) >= 2:
             lead = max(-cfg.max_lead, min(cfg.max_lead, velocity * lead_s))
         target = cmd + self._offset + lead
-        leashed = False
-        if cfg.leash > 0:
-            here, _ = validate_command(block_angle, math.inf)
-            if here is not None:
-                target, leashed = leash_target(target, here, cfg.leash)
-                self.leashed_steps += leashed
+        leashed = released = False
+        here, _ = validate_command(block_angle, math.inf)
+        if cfg.leash > 0 and here is not None:
+            target, leashed = leash_target(target, here, cfg.leash)
+            self.leashed_steps += leashed
+        if cfg.stall_release > 0:
+            target, released = self._release(target, here, t, ev)
         delta = target - self.goal
         limited = abs(delta) > cfg.max_step
         if limited:
             delta = math.copysign(cfg.max_step, delta)
             self.limited_steps += 1
         self.goal += delta
-        if limited or leashed or self._offset:
+        if limited or leashed or released or self._offset:
             goal_rate = delta / cfg.dt  # the layer shapes the goal: its own motion
         else:
             goal_rate = measured if measured is not None and is_fresh else velocity
@@ -373,7 +394,40 @@ class SafetyLayer:
             lead,
             leashed,
             goal_rate,
+            released,
         )
+
+    def _release(self, target: float, here: float | None, t: float, ev: list[str]) -> tuple[float, bool]:
+        """The stall release for one step: watch the previous step's goal sent and the block ``here`` (rad) for a
+        stall; while releasing, hold ``target`` within ``stall_release`` rad of the block. Returns the target and
+        whether the release acted."""
+        if here is None:  # no block reading: nothing to watch or to hold the goal to
+            self._end_release()
+            return target, False
+        radius = float(self.config.stall_release)
+        if not self._releasing:
+            w = self._stall_watch
+            w.append((self.goal, here))  # the goal sent last step, the block after that step
+            if len(w) == w.maxlen:
+                blocks = [b for _, b in w]
+                far = all(abs(_wrap(g - b)) > STALL_GAP for g, b in w)
+                if far and max(blocks) - min(blocks) < STALL_STILL:
+                    self._releasing = True
+                    self.stall_releases += 1
+                    self._event(ev, t, f"stall release: goal held within {radius:g} rad of the block")
+        if not self._releasing:
+            return target, False
+        held, acted = leash_target(target, here, radius)
+        if not acted:  # the goal is close again: the release ends, the watch starts afresh
+            self._end_release()
+            return target, False
+        self.released_steps += 1
+        return held, True
+
+    def _end_release(self) -> None:
+        """Stop a stall release (if any) and forget the watched steps."""
+        self._releasing = False
+        self._stall_watch.clear()
 
     def set_auto_lead(self, on: bool) -> None:
         """Turn the self-tuning lead on (a fresh estimate, starting from ``lead_s``) or off (back to ``lead_s``)."""
@@ -404,13 +458,15 @@ class SafetyLayer:
 
     def summary(self) -> dict[str, Any]:
         """Counters as a dict: ``rejected``, ``hold_events``, ``switches``, ``limited_steps``, ``leashed_steps``,
-        ``estops``, ``hold``, ``estopped``."""
+        ``stall_releases``, ``released_steps``, ``estops``, ``hold``, ``estopped``."""
         return {
             "rejected": self.rejected,
             "hold_events": self.hold_events,
             "switches": self.switches,
             "limited_steps": self.limited_steps,
             "leashed_steps": self.leashed_steps,
+            "stall_releases": self.stall_releases,
+            "released_steps": self.released_steps,
             "estops": self.estops,
             "hold": self.hold,
             "estopped": self.estopped,

@@ -7,8 +7,11 @@ after a fast swing. Every session of :func:`efold_lib.teleop.measure.table_iv` r
 
 :func:`stall_rows` summarises the cells of such result files: the share of sessions with a stall, with its
 Wilson 95 % interval, the stalled seconds, the mean MSE against the operator with and without the stalled
-sessions, and the share of the squared error inside stalls. :func:`write_stall_summary` renders every file of a
-folder (``data/results/stalls/``) into one Markdown table.
+sessions, and the share of the squared error inside stalls. :func:`remedy_rows` pairs each file measured with a
+remedy on the goal sent (the goal leash or the stall release, :class:`~efold_lib.teleop.safety.SafetyConfig`) with
+the file of the same operators and lead without one: the per-operator change of the MSE against the operator, its
+bootstrap interval, the failures and the sessions in which the remedy acted. :func:`write_stall_summary` renders
+every file of a folder (``data/results/stalls/``) into one Markdown file with both tables.
 """
 
 from __future__ import annotations
@@ -21,22 +24,49 @@ from typing import Any
 import numpy as np
 
 from efold_lib.common import DT, atomic_write
-from efold_lib.metrics import STALL_GAP, STALL_MIN_STEPS, STALL_STILL, wilson_interval
+from efold_lib.metrics import STALL_GAP, STALL_MIN_STEPS, STALL_STILL, bootstrap_mean_ci, wilson_interval
 from efold_lib.paths import RESULTS_DIR
 
 STALLS_DIR = RESULTS_DIR / "stalls"
 """Where the stall measurements live (``teleop-table ... --out data/results/stalls/<name>.json``)."""
 
-__all__ = ["STALLS_DIR", "lead_label", "stall_markdown", "stall_rows", "write_stall_summary"]
+__all__ = [
+    "STALLS_DIR",
+    "lead_label",
+    "remedy_markdown",
+    "remedy_rows",
+    "stall_markdown",
+    "stall_rows",
+    "write_stall_summary",
+]
 
 
 def lead_label(config: dict[str, Any]) -> str:
-    """The command prediction of a result file's config: ``auto``, ``0.16 s`` or ``0`` (none)."""
-    if config.get("auto_lead"):
-        return "auto"
+    """The command prediction of a result file's config (``auto``, ``0.16 s`` or ``0`` for none), then its remedy
+    on the goal sent, if any (``, leash 1.5 rad``, ``, release 0.8 rad``)."""
     lead = float(config.get("lead_s", 0.0))
-    label = f"{lead:g} s" if lead else "0"
-    return label + (f", leash {float(config['leash']):g} rad" if config.get("leash") else "")
+    label = "auto" if config.get("auto_lead") else (f"{lead:g} s" if lead else "0")
+    return label + "".join(f", {name} {float(config[key]):g} rad" for key, name in _REMEDIES if config.get(key))
+
+
+_REMEDIES = (("leash", "leash"), ("stall_release", "release"))
+"""The safety layer's remedies on the goal sent: (config key, label)."""
+
+
+def _remedy(config: dict[str, Any]) -> tuple[float, float]:
+    return tuple(float(config.get(key) or 0.0) for key, _ in _REMEDIES)  # type: ignore[return-value]
+
+
+def _protocol(config: dict[str, Any]) -> tuple[Any, ...]:
+    """What must match for two files' sessions to pair: operators, length, sensors and the lead."""
+    return (
+        int(config["seed"]),
+        int(config["tests"]),
+        float(config.get("seconds", 0.0)),
+        tuple(config.get("sensors", ())),
+        float(config.get("lead_s", 0.0)),
+        bool(config.get("auto_lead", False)),
+    )
 
 
 def stall_rows(result: dict[str, Any], source: str = "") -> list[dict[str, Any]]:
@@ -104,16 +134,89 @@ def stall_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
     return "\n".join(head + lines) + "\n"
 
 
+def remedy_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Paired effect of a remedy on the goal sent. ``results`` maps a file name to a
+    :func:`~efold_lib.teleop.measure.table_iv` result; every result with a leash or a stall release is paired, cell
+    by cell and operator seed by seed, with the result of the same protocol (:func:`_protocol`) and no remedy.
+    Per cell: ``mean_change`` of ``mse_operator`` (with minus without, rad²) and its bootstrap ``ci``, the seeds
+    ``better`` / ``worse``, the ``failures`` (drops and tips) with and without, and ``acted`` (sessions in which the
+    remedy held the goal back at least once). A remedy file without a reference is skipped."""
+    refs = {_protocol(r["config"]): (name, r) for name, r in results.items() if not any(_remedy(r["config"]))}
+    rows = []
+    for name, res in results.items():
+        cfg = res["config"]
+        if not any(_remedy(cfg)) or _protocol(cfg) not in refs:
+            continue
+        ref_name, ref = refs[_protocol(cfg)]
+        for key, cell in res["cells"].items():
+            if key not in ref["cells"]:
+                continue
+            before = {t["seed"]: t for t in ref["cells"][key]["tests"]}
+            pairs = [(before[t["seed"]], t) for t in cell["tests"] if t.get("seed") in before]
+            if not pairs:
+                continue
+            d = np.array([float(b["mse_operator"]) - float(a["mse_operator"]) for a, b in pairs])
+            fail = [sum(bool(t.get("dropped")) + bool(t.get("tipped")) for t in side) for side in zip(*pairs)]
+            acted = sum(int(t.get("leashed_steps", 0)) > 0 or int(t.get("stall_releases", 0)) > 0 for _, t in pairs)
+            sensor, policy = key.split("/", 1)
+            rows.append(
+                {
+                    "source": name,
+                    "reference": ref_name,
+                    "sensor": sensor,
+                    "policy": policy,
+                    "setting": lead_label(cfg),
+                    "sessions": len(pairs),
+                    "mean_change": float(d.mean()),
+                    "ci": list(bootstrap_mean_ci(d)),
+                    "better": int((d < 0).sum()),
+                    "worse": int((d > 0).sum()),
+                    "failures": fail[1],
+                    "failures_reference": fail[0],
+                    "acted": int(acted),
+                    "stall_releases": int(sum(int(t.get("stall_releases", 0)) for _, t in pairs)),
+                }
+            )
+    return rows
+
+
+def remedy_markdown(rows: list[dict[str, Any]]) -> str:
+    """The rows of :func:`remedy_rows` as a Markdown table."""
+    lines = [
+        "## Remedies on the goal sent, paired with the same operators without one",
+        "",
+        "Change of the MSE against the operator (with minus without, rad²; 95 % percentile bootstrap of the mean). "
+        "*Acted*: sessions in which the leash or the release held the goal back at least once. Failures: drops "
+        "and tips.",
+        "",
+        "| file | reference | sensor | policy | setting | sessions | mean change | 95 % interval | "
+        "better / worse | failures (reference) | acted | releases |",
+        "|---|---|---|---|---|---:|---:|---|---|---|---:|---:|",
+    ]
+    for r in rows:
+        lo, hi = r["ci"]
+        lines.append(
+            f"| {r['source']} | {r['reference']} | {r['sensor']} | {r['policy']} | {r['setting']} | "
+            f"{r['sessions']} | {r['mean_change']:+.4f} | {lo:+.4f} to {hi:+.4f} | {r['better']} / {r['worse']} | "
+            f"{r['failures']} ({r['failures_reference']}) | {r['acted']} | {r['stall_releases']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def write_stall_summary(folder: str | os.PathLike[str] = STALLS_DIR, out: str | os.PathLike[str] | None = None) -> Path:
-    """Render every ``*.json`` in ``folder`` into ``folder/stalls.md`` (or ``out``); returns the path."""
+    """Render every ``*.json`` in ``folder`` into ``folder/stalls.md`` (or ``out``): the stalls of every file, then
+    the paired effect of each remedy (:func:`remedy_rows`) when the folder has one; returns the path."""
     folder = Path(folder)
     files = sorted(folder.glob("*.json"))
     if not files:
         raise FileNotFoundError(f"no stall measurements (*.json) in {folder}")
-    rows = []
-    for f in files:
-        rows += stall_rows(json.loads(f.read_text(encoding="utf-8")), f.name)
+    results = {f.name: json.loads(f.read_text(encoding="utf-8")) for f in files}
+    rows = [row for name, res in results.items() for row in stall_rows(res, name)]
     path = Path(out) if out is not None else folder / "stalls.md"
     cmd = 'python -c "from efold_lib.teleop.stalls import write_stall_summary as w; w()"'
-    atomic_write(path, stall_markdown(rows, cmd))
+    text = stall_markdown(rows, cmd)
+    remedies = remedy_rows(results)
+    if remedies:
+        text += "\n" + remedy_markdown(remedies)
+    atomic_write(path, text)
     return path
