@@ -64,6 +64,8 @@ def test_every_table_iv_session_records_its_stalls():
         assert isinstance(t["stalls"], int) and t["stall_s"] >= 0.0
         assert (t["stalls"] == 0) == (t["stall_s"] == 0.0)
         assert 0.0 <= t["mse_operator_stalled"] <= t["mse_operator"] and not math.isnan(t["mse_operator"])
+        assert 0.0 <= t["tilt_max_deg"] < 60.0  # the block's tilt is recorded; over 60 deg the session would stop
+        assert (t["stalls"] == 0) == math.isnan(t["tilt_stall_max_deg"])
     (row,) = stall_rows(res)
     assert row["sessions"] == 2
 
@@ -117,3 +119,21 @@ def test_table_iv_with_the_stall_release_records_it(tmp_path):
         table_iv(tests=2, seconds=2.0, sensors=("imu",), policies=("zero",), out=out, merge=True, auto_lead=True)
     with pytest.raises(ValueError, match="stall_release"):
         table_iv(tests=1, seconds=1.0, sensors=("imu",), policies=("zero",), out=None, stall_release=-1.0)
+
+
+def test_session_metrics_report_the_tilt_inside_stalls():
+    """A goal jump of 2 rad at step 20 that the block does not follow for 40 steps, while it tips up to 30 degrees
+    from step 30 on (45 degrees once it turns again): the tilt inside the stall is the largest tilt of the stalled steps, not of the session."""
+    import numpy as np
+
+    from efold_lib.teleop.loop import session_metrics
+
+    goal = np.r_[np.zeros(20), np.full(60, 2.0)]
+    angle = np.r_[np.zeros(60), np.linspace(0.0, 2.0, 20)]
+    tilt = np.radians(np.r_[np.zeros(30), np.full(35, 30.0), np.full(15, 45.0)])
+    m = session_metrics(goal, angle, np.zeros((80, 20)), goal, tilt=tilt)
+    assert m["stalls"] == 1 and m["tilt_max_deg"] == pytest.approx(45.0)
+    assert m["tilt_stall_max_deg"] == pytest.approx(30.0)
+    still = session_metrics(goal, goal, np.zeros((80, 20)), goal, tilt=tilt)
+    assert still["stalls"] == 0 and math.isnan(still["tilt_stall_max_deg"])
+    assert "tilt_max_deg" not in session_metrics(goal, goal, np.zeros((80, 20)), goal)  # no tilt given

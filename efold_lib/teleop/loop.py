@@ -123,6 +123,9 @@ class StepRecord:
     """The part of ``compute_ms`` spent reading the source (a simulated camera: frame synthesis + ArUco detection)."""
     tipped: bool = False
     """The block has turned over on the palm (this step ended the session)."""
+    tilt: float = math.nan
+    """The block's tilt after the step (rad, the env's ``info["tilt"]``: the angle between its z axis and the palm's
+    normal; nan when no step ran)."""
 
 
 def _percentile(x: np.ndarray, q: float) -> float:
@@ -135,12 +138,15 @@ def session_metrics(
     actions: np.ndarray,
     true_angle: np.ndarray | None = None,
     dt: float = DT,
+    tilt: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Tracking numbers of a session: ``mse`` (rad^2, block vs goal sent), ``mse_operator`` (block vs the operator's
     true angle, when known), ``saturation_pct``, ``latency_steps``/``latency_s`` (phase lag of the block behind the
     goal at the goal's dominant frequency, positive = lag), ``latency_operator_*`` (behind the operator), and
     ``stalls`` / ``stall_s`` (spans where the block held still far from the goal sent, :func:`metrics.stall_mask`)
-    and ``mse_operator_stalled`` (the part of ``mse_operator`` that those steps contribute).
+    and ``mse_operator_stalled`` (the part of ``mse_operator`` that those steps contribute). With the block's
+    ``tilt`` per step (rad): ``tilt_max_deg`` over the session and ``tilt_stall_max_deg`` over its stalled steps
+    (nan without a stall): whether the block was tipped up on the palm while it stalled.
 
     Uses :mod:`efold_lib.metrics` (wrapped MSE, FFT phase latency, saturation).
     """
@@ -158,6 +164,11 @@ def session_metrics(
     stalled = M.stall_mask(angle, goal) if n else np.zeros(0, dtype=bool)
     out["stalls"] = int(M.stall_count(stalled)) if n else 0
     out["stall_s"] = float(np.count_nonzero(stalled) * dt)
+    if tilt is not None and np.asarray(tilt).size == n and n:
+        deg = np.degrees(np.asarray(tilt, dtype=np.float64))
+        out["tilt_max_deg"] = float(np.nanmax(deg)) if np.isfinite(deg).any() else math.nan
+        in_stall = deg[stalled & np.isfinite(deg)]
+        out["tilt_stall_max_deg"] = float(in_stall.max()) if in_stall.size else math.nan
     if true_angle is not None and np.asarray(true_angle).size == n and n and np.all(np.isfinite(true_angle)):
         tr = np.asarray(true_angle, dtype=np.float64)
         out["mse_operator"] = float(M.wrapped_mse(angle, tr))
@@ -366,6 +377,7 @@ class TeleopLoop:
         events += out.events
         dropped = diverged = tipped = False
         action = None
+        tilt = math.nan
         if out.estop:
             saturation = math.nan
         else:
@@ -417,6 +429,7 @@ class TeleopLoop:
             action,
             sensor_ms,
             tipped,
+            tilt,
         )
         if not out.estop:
             self.records.append(rec)
@@ -516,7 +529,7 @@ class TeleopLoop:
     # ------------------------------------------------------------------ results
     def arrays(self) -> dict[str, np.ndarray]:
         """The session's records as arrays (``t``, ``goal``, ``angle``, ``true_angle``, ``raw`` (nan if not a number),
-        ``hold``, ``fresh``, ``saturation``, ``compute_ms``, ``actions`` (steps, 20))."""
+        ``hold``, ``fresh``, ``saturation``, ``compute_ms``, ``sensor_ms``, ``tilt`` (rad), ``actions`` (steps, 20))."""
         r = self.records
 
         def num(x: Any) -> float:
@@ -537,6 +550,7 @@ class TeleopLoop:
             "saturation": np.array([x.saturation for x in r]),
             "compute_ms": np.array([x.compute_ms for x in r]),
             "sensor_ms": np.array([x.sensor_ms for x in r]),
+            "tilt": np.array([x.tilt for x in r]),
             "actions": np.array(self.actions, dtype=np.float32).reshape(-1, 20),
         }
 
@@ -570,7 +584,7 @@ class TeleopLoop:
             "sensor_ms_p50": _percentile(a["sensor_ms"], 50),
             "sensor_ms_p99": _percentile(a["sensor_ms"], 99),
         }
-        out.update(session_metrics(a["goal"], a["angle"], a["actions"], a["true_angle"]))
+        out.update(session_metrics(a["goal"], a["angle"], a["actions"], a["true_angle"], tilt=a["tilt"]))
         s = self.safety
         out.update(
             {
