@@ -137,3 +137,27 @@ def test_session_metrics_report_the_tilt_inside_stalls():
     still = session_metrics(goal, goal, np.zeros((80, 20)), goal, tilt=tilt)
     assert still["stalls"] == 0 and math.isnan(still["tilt_stall_max_deg"])
     assert "tilt_max_deg" not in session_metrics(goal, goal, np.zeros((80, 20)), goal)  # no tilt given
+
+
+def test_tilt_rows_ask_whether_the_stalled_sessions_tipped_the_block(tmp_path):
+    from efold_lib.teleop.stalls import tilt_rows, write_tilt_summary
+
+    def session(seed, mse, stalls, tilt, in_stall=math.nan):
+        return {**_session(mse, stalls), "seed": seed, "tilt_max_deg": tilt, "tilt_stall_max_deg": in_stall}
+
+    tests = [session(100 + i, 0.02, 0, 2.0 + 0.1 * i) for i in range(20)] + [session(120, 0.3, 1, 40.0, 33.0)]
+    res = {"config": {"tests": 21, "seed": 100}, "cells": {"imu/best": {"tests": tests}}}
+    before = json.loads(json.dumps(res))
+    before["cells"]["imu/best"]["tests"][3]["mse_operator"] = 0.025
+    (row,) = tilt_rows(res, "t.json", before)
+    assert row["stalled"] == [{"seed": 120, "tilt_in_stall_deg": 33.0}] and row["tipped_stalls"]
+    assert row["unstalled_tilt_median_deg"] == pytest.approx(2.95)
+    assert 3.7 < row["unstalled_tilt_p95_deg"] < 3.9 and row["max_mse_difference"] == pytest.approx(0.005)
+    tests[-1]["tilt_stall_max_deg"] = 3.0  # a stall with the block flat: not a tipped-block stall
+    assert not tilt_rows(res)[0]["tipped_stalls"]
+    with pytest.raises(ValueError, match="tilt fields"):
+        tilt_rows(_result([_session(0.1)]))
+    (tmp_path / "new").mkdir()
+    (tmp_path / "new" / "t.json").write_text(json.dumps(res))
+    text = write_tilt_summary(tmp_path / "new", tmp_path / "none").read_text()
+    assert "| t.json | imu | best | 21 | 120 (3) |" in text and "| no | nan |" in text

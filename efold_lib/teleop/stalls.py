@@ -11,7 +11,9 @@ sessions, and the share of the squared error inside stalls. :func:`remedy_rows` 
 remedy on the goal sent (the goal leash or the stall release, :class:`~efold_lib.teleop.safety.SafetyConfig`) with
 the file of the same operators and lead without one: the per-operator change of the MSE against the operator, its
 bootstrap interval, the failures and the sessions in which the remedy acted. :func:`write_stall_summary` renders
-every file of a folder (``data/results/stalls/``) into one Markdown file with both tables.
+every file of a folder (``data/results/stalls/``) into one Markdown file with both tables. :func:`tilt_rows` asks
+whether the stalled sessions are those in which the block tipped up on the palm (``tilt_stall_max_deg`` against the
+unstalled sessions' ``tilt_max_deg``); :func:`write_tilt_summary` renders ``data/results/stalls-tilt/``.
 """
 
 from __future__ import annotations
@@ -29,14 +31,20 @@ from efold_lib.paths import RESULTS_DIR
 
 STALLS_DIR = RESULTS_DIR / "stalls"
 """Where the stall measurements live (``teleop-table ... --out data/results/stalls/<name>.json``)."""
+TILT_DIR = RESULTS_DIR / "stalls-tilt"
+"""The same sessions measured again with the block's tilt recorded."""
 
 __all__ = [
     "STALLS_DIR",
     "lead_label",
+    "TILT_DIR",
     "remedy_markdown",
     "remedy_rows",
     "stall_markdown",
     "stall_rows",
+    "tilt_markdown",
+    "tilt_rows",
+    "write_tilt_summary",
     "write_stall_summary",
 ]
 
@@ -220,3 +228,89 @@ def write_stall_summary(folder: str | os.PathLike[str] = STALLS_DIR, out: str | 
         text += "\n" + remedy_markdown(remedies)
     atomic_write(path, text)
     return path
+
+
+def tilt_rows(
+    result: dict[str, Any], source: str = "", reference: dict[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """Per cell: the largest tilt (degrees) inside each stalled session's stalls, the unstalled sessions' largest
+    tilt (median and 95th percentile), and ``tipped_stalls``: every stalled session's tilt inside its stalls is above
+    that 95th percentile. With ``reference`` (the same sessions measured before), ``max_mse_difference``: the largest
+    change of ``mse_operator`` over the sessions paired by seed (0 when the runs repeat). Raises ``ValueError`` for
+    sessions without the tilt fields."""
+    rows = []
+    for key, cell in result["cells"].items():
+        tests = cell["tests"]
+        if any("tilt_max_deg" not in t for t in tests):
+            raise ValueError(f"{source or 'the result'}: cell {key} has sessions without the tilt fields")
+        stalled = [t for t in tests if int(t["stalls"]) > 0]
+        calm = np.array([float(t["tilt_max_deg"]) for t in tests if int(t["stalls"]) == 0])
+        p95 = float(np.percentile(calm, 95)) if calm.size else float("nan")
+        inside = [float(t["tilt_stall_max_deg"]) for t in stalled]
+        diff = float("nan")
+        if reference is not None and key in reference.get("cells", {}):
+            before = {t["seed"]: float(t["mse_operator"]) for t in reference["cells"][key]["tests"]}
+            d = [abs(float(t["mse_operator"]) - before[t["seed"]]) for t in tests if t.get("seed") in before]
+            diff = max(d) if d else float("nan")
+        sensor, policy = key.split("/", 1)
+        rows.append(
+            {
+                "source": source,
+                "sensor": sensor,
+                "policy": policy,
+                "sessions": len(tests),
+                "stalled": [{"seed": int(t["seed"]), "tilt_in_stall_deg": v} for t, v in zip(stalled, inside)],
+                "unstalled_tilt_median_deg": float(np.median(calm)) if calm.size else float("nan"),
+                "unstalled_tilt_p95_deg": p95,
+                "tipped_stalls": bool(inside) and all(v > p95 for v in inside),
+                "max_mse_difference": diff,
+            }
+        )
+    return rows
+
+
+def tilt_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
+    """The rows of :func:`tilt_rows` as a Markdown table."""
+    lines = [
+        "# Stalls and the block's tilt",
+        "",
+        "Tilt: the angle (degrees) between the block's z axis and the palm's normal (the env's `info['tilt']`), "
+        "largest inside a session's stalls, or over a whole session without a stall. *Tipped*: every stalled "
+        "session's tilt inside its stalls is above the 95th percentile of the unstalled sessions' largest tilt. "
+        "*Repeats*: the largest change of a session's MSE against the operator from the same session measured "
+        "before (rad²; 0 means the runs repeat).",
+        "",
+    ]
+    if command:
+        lines += [f"Rendered by `{command}`.", ""]
+    lines += [
+        "| file | sensor | policy | sessions | stalled sessions: operator (tilt in the stall) | "
+        "unstalled: largest tilt median / 95th pct | tipped | repeats |",
+        "|---|---|---|---:|---|---|---|---:|",
+    ]
+    for r in rows:
+        stalls = ", ".join(f"{x['seed']} ({x['tilt_in_stall_deg']:.0f})" for x in r["stalled"]) or "none"
+        lines.append(
+            f"| {r['source']} | {r['sensor']} | {r['policy']} | {r['sessions']} | {stalls} | "
+            f"{r['unstalled_tilt_median_deg']:.1f} / {r['unstalled_tilt_p95_deg']:.1f} | "
+            f"{'yes' if r['tipped_stalls'] else 'no'} | {r['max_mse_difference']:.1e} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_tilt_summary(
+    folder: str | os.PathLike[str] = TILT_DIR, reference: str | os.PathLike[str] = STALLS_DIR
+) -> Path:
+    """Render every ``*.json`` in ``folder`` into ``folder/tilt.md``, each checked against the file of the same
+    name in ``reference`` when there is one; returns the path."""
+    folder, reference = Path(folder), Path(reference)
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise FileNotFoundError(f"no tilt measurements (*.json) in {folder}")
+    rows = []
+    for f in files:
+        ref = reference / f.name
+        before = json.loads(ref.read_text(encoding="utf-8")) if ref.exists() else None
+        rows += tilt_rows(json.loads(f.read_text(encoding="utf-8")), f.name, before)
+    cmd = 'python -c "from efold_lib.teleop.stalls import write_tilt_summary as w; w()"'
+    return atomic_write(folder / "tilt.md", tilt_markdown(rows, cmd))
