@@ -123,7 +123,8 @@ def test_table_iv_with_the_stall_release_records_it(tmp_path):
 
 def test_session_metrics_report_the_tilt_inside_stalls():
     """A goal jump of 2 rad at step 20 that the block does not follow for 40 steps, while it tips up to 30 degrees
-    from step 30 on (45 degrees once it turns again): the tilt inside the stall is the largest tilt of the stalled steps, not of the session."""
+    from step 30 on (45 degrees once it turns again): the tilt inside the stall is the largest tilt of the stalled
+    steps, not of the session."""
     import numpy as np
 
     from efold_lib.teleop.loop import session_metrics

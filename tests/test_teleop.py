@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from efold_lib.common import machine_info, machine_label
+from efold_lib.common import json_text, machine_info, machine_label
 from efold_lib.env import DT
 from efold_lib.teleop import (
     Command,
@@ -850,7 +850,8 @@ def test_table_iv_merge_re_measures_one_policy_and_keeps_the_other_rows(tmp_path
     merged = table_iv(tests=1, seconds=0.4, sensors=("imu",), policies=("random",), out=out, merge=True)
     on_disk = json.loads(out.read_text())
     assert list(on_disk["cells"]) == ["imu/zero", "imu/random"] and on_disk["config"]["policies"] == ["zero", "random"]
-    assert on_disk["cells"]["imu/zero"] == json.loads(json.dumps(first["cells"]["imu/zero"]))  # kept as it was
+    # kept as it was (in strict JSON: a session's NaN, such as the tilt inside stalls it did not have, is null)
+    assert on_disk["cells"]["imu/zero"] == json.loads(json_text(first["cells"]["imu/zero"]))
     assert on_disk["created"] == first["created"] and list(on_disk["remeasured"]) == ["random"]
     # the file keeps the first run's machine; the re-measured rows name their own
     assert on_disk["machine"] == first["machine"] and on_disk["remeasured"]["random"]["machine"]["platform"]
