@@ -60,6 +60,8 @@ CLI_BAD = [
     ["teleop-table", "--tests", "None"],
     ["teleop", "--lead", "-0.1"],
     ["teleop-table", "--lead", "nan"],
+    ["teleop", "--stall-release", "-0.8"],
+    ["teleop-table", "--stall-release", "inf"],
     ["pong", "--ball-speed", "nan"],
     ["pong", "--paddle-size", "2"],
     ["pong", "--deadband", "nan"],

@@ -162,3 +162,13 @@ def test_tilt_rows_ask_whether_the_stalled_sessions_tipped_the_block(tmp_path):
     (tmp_path / "new" / "t.json").write_text(json.dumps(res))
     text = write_tilt_summary(tmp_path / "new", tmp_path / "none").read_text()
     assert "| t.json | imu | best | 21 | 120 (3) |" in text and "| no | nan |" in text
+
+
+def test_a_live_teleop_session_takes_the_stall_release(capsys, tmp_path, monkeypatch):
+    from efold_lib.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    args = ["teleop", "--source", "script", "--seconds", "1", "--fast", "--stall-release", "0.8", "--json", "-"]
+    assert main(args) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["steps"] == 25 and data["stall_releases"] == 0 and data["released_steps"] == 0
