@@ -39,6 +39,8 @@ function                              what                                      
 :func:`stall_mask`                    steps in a stall: for 1 s the goal is > 1 rad   bool per step
                                       from the block, which spans < 0.25 rad
 :func:`stall_count`                   separate stalls                                 count
+:func:`longest_run`                   longest run of ``True`` steps (optionally only  steps
+                                      runs that overlap a second mask)
 ====================================  ==============================================  ==================
 
 **Step responses.** For :func:`step_metrics` and friends the response is
@@ -82,6 +84,8 @@ __all__ = [
     "STALL_GAP",
     "STALL_MIN_STEPS",
     "STALL_STILL",
+    "TIPPED_DEG",
+    "longest_run",
     "step_metrics",
     "steady_state_error_pct",
     "total_energy",
@@ -446,6 +450,26 @@ def stall_count(mask: ArrayLike) -> NDArray[np.int64]:
     s = np.asarray(mask, dtype=bool)
     rises = s[..., 1:] & ~s[..., :-1]
     return (np.count_nonzero(rises, axis=-1) + s[..., 0]).astype(np.int64)
+
+
+TIPPED_DEG: float = 20.0
+"""A block tilted more than this (degrees) from the palm's normal counts as tipped up (the env's ``info["tilt"]``)."""
+
+
+def longest_run(mask: ArrayLike, overlapping: ArrayLike | None = None) -> int:
+    """The longest run of consecutive ``True`` steps of a 1-D ``mask`` (steps; 0 for none). With ``overlapping`` (a
+    mask of the same length), only the runs that share at least one step with it count."""
+    m = np.asarray(mask, dtype=bool).ravel()
+    if overlapping is not None:
+        o = np.asarray(overlapping, dtype=bool).ravel()
+        if o.shape != m.shape:
+            raise ValueError(f"longest_run: masks of {m.size} and {o.size} steps")
+    edges = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
+    best = 0
+    for start, end in zip(edges[::2], edges[1::2]):
+        if overlapping is None or o[start:end].any():
+            best = max(best, int(end - start))
+    return best
 
 
 # --------------------------------------------------------------------------- uncertainty of a mean over tests

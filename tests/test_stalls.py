@@ -135,8 +135,11 @@ def test_session_metrics_report_the_tilt_inside_stalls():
     m = session_metrics(goal, angle, np.zeros((80, 20)), goal, tilt=tilt)
     assert m["stalls"] == 1 and m["tilt_max_deg"] == pytest.approx(45.0)
     assert m["tilt_stall_max_deg"] == pytest.approx(30.0)
+    # tipped (over 20 degrees) from step 30 to the end: one spell of 50 steps, and it overlaps the stall
+    assert m["tipped_longest_s"] == pytest.approx(50 * 0.04) and m["tipped_stall_longest_s"] == pytest.approx(2.0)
     still = session_metrics(goal, goal, np.zeros((80, 20)), goal, tilt=tilt)
     assert still["stalls"] == 0 and math.isnan(still["tilt_stall_max_deg"])
+    assert math.isnan(still["tipped_stall_longest_s"]) and still["tipped_longest_s"] == pytest.approx(2.0)
     assert "tilt_max_deg" not in session_metrics(goal, goal, np.zeros((80, 20)), goal)  # no tilt given
 
 
@@ -172,3 +175,41 @@ def test_a_live_teleop_session_takes_the_stall_release(capsys, tmp_path, monkeyp
     assert main(args) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["steps"] == 25 and data["stall_releases"] == 0 and data["released_steps"] == 0
+
+
+def test_longest_run_and_the_runs_that_overlap_a_mask():
+    from efold_lib.metrics import longest_run
+
+    m = [0, 1, 1, 0, 1, 1, 1, 0, 1]
+    assert longest_run(m) == 3 and longest_run([]) == 0 and longest_run([0, 0]) == 0 and longest_run([1, 1]) == 2
+    assert longest_run(m, [0, 1, 0, 0, 0, 0, 0, 0, 0]) == 2  # only the first run touches it
+    assert longest_run(m, [0, 0, 0, 0, 0, 0, 0, 0, 1]) == 1  # a run at the very end
+    assert longest_run(m, [0] * 9) == 0
+    with pytest.raises(ValueError, match="masks of"):
+        longest_run(m, [1, 0])
+
+
+def test_tilt_rows_report_how_long_the_stalled_block_stayed_tipped():
+    from efold_lib.teleop.stalls import tilt_markdown, tilt_rows
+
+    def session(seed, stalls, spell, stall_spell=math.nan):
+        return {
+            **_session(0.05, stalls),
+            "seed": seed,
+            "tilt_max_deg": 30.0,
+            "tilt_stall_max_deg": 30.0 if stalls else math.nan,
+            "tipped_longest_s": spell,
+            "tipped_stall_longest_s": stall_spell,
+        }
+
+    tests = [session(i, 0, 0.1 * (i % 5)) for i in range(20)] + [session(20, 1, 1.5, 1.2), session(21, 2, 0.9, 0.9)]
+    (row,) = tilt_rows({"config": {"tests": 22, "seed": 0}, "cells": {"camera/best": {"tests": tests}}}, "k.json")
+    assert [e["tipped_s"] for e in row["stalled"]] == [1.2, 0.9]
+    assert row["unstalled_tipped_median_s"] == pytest.approx(0.2)
+    assert row["unstalled_tipped_p95_s"] == pytest.approx(0.4)
+    assert row["long_tipped_stalls"]
+    assert "| k.json | camera | best | 20 (1.20), 21 (0.90) | 0.20 / 0.40 | yes |" in tilt_markdown([row])
+    tests[-1]["tipped_stall_longest_s"] = 0.3  # one stall with a short spell: the reading fails
+    assert not tilt_rows({"config": {"tests": 22, "seed": 0}, "cells": {"camera/best": {"tests": tests}}})[0][
+        "long_tipped_stalls"
+    ]

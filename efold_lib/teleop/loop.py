@@ -146,7 +146,9 @@ def session_metrics(
     ``stalls`` / ``stall_s`` (spans where the block held still far from the goal sent, :func:`metrics.stall_mask`)
     and ``mse_operator_stalled`` (the part of ``mse_operator`` that those steps contribute). With the block's
     ``tilt`` per step (rad): ``tilt_max_deg`` over the session and ``tilt_stall_max_deg`` over its stalled steps
-    (nan without a stall): whether the block was tipped up on the palm while it stalled.
+    (nan without a stall): whether the block was tipped up on the palm while it stalled; ``tipped_longest_s``, the
+    longest spell with the block tilted over :data:`metrics.TIPPED_DEG`, and ``tipped_stall_longest_s``, the longest
+    such spell that overlaps a stall (nan without a stall).
 
     Uses :mod:`efold_lib.metrics` (wrapped MSE, FFT phase latency, saturation).
     """
@@ -169,6 +171,9 @@ def session_metrics(
         out["tilt_max_deg"] = float(np.nanmax(deg)) if np.isfinite(deg).any() else math.nan
         in_stall = deg[stalled & np.isfinite(deg)]
         out["tilt_stall_max_deg"] = float(in_stall.max()) if in_stall.size else math.nan
+        tipped = np.nan_to_num(deg, nan=0.0) > M.TIPPED_DEG
+        out["tipped_longest_s"] = M.longest_run(tipped) * dt
+        out["tipped_stall_longest_s"] = M.longest_run(tipped, stalled) * dt if stalled.any() else math.nan
     if true_angle is not None and np.asarray(true_angle).size == n and n and np.all(np.isfinite(true_angle)):
         tr = np.asarray(true_angle, dtype=np.float64)
         out["mse_operator"] = float(M.wrapped_mse(angle, tr))

@@ -26,18 +26,28 @@ from typing import Any
 import numpy as np
 
 from efold_lib.common import DT, atomic_write
-from efold_lib.metrics import STALL_GAP, STALL_MIN_STEPS, STALL_STILL, bootstrap_mean_ci, wilson_interval
+from efold_lib.metrics import (
+    STALL_GAP,
+    STALL_MIN_STEPS,
+    STALL_STILL,
+    TIPPED_DEG,
+    bootstrap_mean_ci,
+    wilson_interval,
+)
 from efold_lib.paths import RESULTS_DIR
 
 STALLS_DIR = RESULTS_DIR / "stalls"
 """Where the stall measurements live (``teleop-table ... --out data/results/stalls/<name>.json``)."""
 TILT_DIR = RESULTS_DIR / "stalls-tilt"
 """The same sessions measured again with the block's tilt recorded."""
+TIPPED_DIR = RESULTS_DIR / "stalls-tipped"
+"""The same sessions again, with how long the block stayed tipped (``tipped_longest_s``)."""
 
 __all__ = [
     "STALLS_DIR",
     "lead_label",
     "TILT_DIR",
+    "TIPPED_DIR",
     "remedy_markdown",
     "remedy_rows",
     "stall_markdown",
@@ -253,19 +263,26 @@ def tilt_rows(
             d = [abs(float(t["mse_operator"]) - before[t["seed"]]) for t in tests if t.get("seed") in before]
             diff = max(d) if d else float("nan")
         sensor, policy = key.split("/", 1)
-        rows.append(
-            {
-                "source": source,
-                "sensor": sensor,
-                "policy": policy,
-                "sessions": len(tests),
-                "stalled": [{"seed": int(t["seed"]), "tilt_in_stall_deg": v} for t, v in zip(stalled, inside)],
-                "unstalled_tilt_median_deg": float(np.median(calm)) if calm.size else float("nan"),
-                "unstalled_tilt_p95_deg": p95,
-                "tipped_stalls": bool(inside) and all(v > p95 for v in inside),
-                "max_mse_difference": diff,
-            }
-        )
+        row = {
+            "source": source,
+            "sensor": sensor,
+            "policy": policy,
+            "sessions": len(tests),
+            "stalled": [{"seed": int(t["seed"]), "tilt_in_stall_deg": v} for t, v in zip(stalled, inside)],
+            "unstalled_tilt_median_deg": float(np.median(calm)) if calm.size else float("nan"),
+            "unstalled_tilt_p95_deg": p95,
+            "tipped_stalls": bool(inside) and all(v > p95 for v in inside),
+            "max_mse_difference": diff,
+        }
+        if all("tipped_longest_s" in t for t in tests):  # how long the block stayed tipped (plan K's files)
+            spells = np.array([float(t["tipped_longest_s"]) for t in tests if int(t["stalls"]) == 0])
+            p95_s = float(np.percentile(spells, 95)) if spells.size else float("nan")
+            for entry, t in zip(row["stalled"], stalled):
+                entry["tipped_s"] = float(t["tipped_stall_longest_s"])
+            row["unstalled_tipped_median_s"] = float(np.median(spells)) if spells.size else float("nan")
+            row["unstalled_tipped_p95_s"] = p95_s
+            row["long_tipped_stalls"] = bool(stalled) and all(e["tipped_s"] > p95_s for e in row["stalled"])
+        rows.append(row)
     return rows
 
 
@@ -295,6 +312,25 @@ def tilt_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
             f"{r['unstalled_tilt_median_deg']:.1f} / {r['unstalled_tilt_p95_deg']:.1f} | "
             f"{'yes' if r['tipped_stalls'] else 'no'} | {r['max_mse_difference']:.1e} |"
         )
+    spells = [r for r in rows if "long_tipped_stalls" in r]
+    if spells:
+        lines += [
+            "",
+            f"How long the block stayed tipped (tilted over {TIPPED_DEG:g} degrees, `metrics.TIPPED_DEG`): the "
+            "longest such spell that overlaps each stall, against the longest spell of each session without a stall "
+            "(s). *Long*: every stall's spell is above the 95th percentile of the unstalled sessions'.",
+            "",
+            "| file | sensor | policy | stalled sessions: operator (tipped spell, s) | "
+            "unstalled: longest tipped spell median / 95th pct (s) | long |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in spells:
+            stalls = ", ".join(f"{x['seed']} ({x['tipped_s']:.2f})" for x in r["stalled"]) or "none"
+            lines.append(
+                f"| {r['source']} | {r['sensor']} | {r['policy']} | {stalls} | "
+                f"{r['unstalled_tipped_median_s']:.2f} / {r['unstalled_tipped_p95_s']:.2f} | "
+                f"{'yes' if r['long_tipped_stalls'] else 'no'} |"
+            )
     return "\n".join(lines) + "\n"
 
 
