@@ -306,7 +306,7 @@ def tilt_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
         "|---|---|---|---:|---|---|---|---:|",
     ]
     for r in rows:
-        stalls = ", ".join(f"{x['seed']} ({x['tilt_in_stall_deg']:.0f})" for x in r["stalled"]) or "none"
+        stalls = _stalled_cell(r, "tilt_in_stall_deg", ".0f")
         lines.append(
             f"| {r['source']} | {r['sensor']} | {r['policy']} | {r['sessions']} | {stalls} | "
             f"{r['unstalled_tilt_median_deg']:.1f} / {r['unstalled_tilt_p95_deg']:.1f} | "
@@ -325,13 +325,18 @@ def tilt_markdown(rows: list[dict[str, Any]], command: str = "") -> str:
             "|---|---|---|---|---|---|",
         ]
         for r in spells:
-            stalls = ", ".join(f"{x['seed']} ({x['tipped_s']:.2f})" for x in r["stalled"]) or "none"
+            stalls = _stalled_cell(r, "tipped_s", ".2f")
             lines.append(
                 f"| {r['source']} | {r['sensor']} | {r['policy']} | {stalls} | "
                 f"{r['unstalled_tipped_median_s']:.2f} / {r['unstalled_tipped_p95_s']:.2f} | "
                 f"{'yes' if r['long_tipped_stalls'] else 'no'} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _stalled_cell(row: dict[str, Any], key: str, fmt: str) -> str:
+    """The stalled sessions of a :func:`tilt_rows` row as ``operator (value)``, ``none`` without one."""
+    return ", ".join(f"{x['seed']} ({x[key]:{fmt}})" for x in row["stalled"]) or "none"
 
 
 def write_tilt_summary(
