@@ -31,10 +31,10 @@ from efold_lib.metrics import (
     STALL_MIN_STEPS,
     STALL_STILL,
     TIPPED_DEG,
-    bootstrap_mean_ci,
     wilson_interval,
 )
 from efold_lib.paths import RESULTS_DIR
+from efold_lib.teleop.measure import paired_change, safety_settings, seed_pairs
 
 STALLS_DIR = RESULTS_DIR / "stalls"
 """Where the stall measurements live (``teleop-table ... --out data/results/stalls/<name>.json``)."""
@@ -62,28 +62,29 @@ __all__ = [
 def lead_label(config: dict[str, Any]) -> str:
     """The command prediction of a result file's config (``auto``, ``0.16 s`` or ``0`` for none), then its remedy
     on the goal sent, if any (``, leash 1.5 rad``, ``, release 0.8 rad``)."""
-    lead = float(config.get("lead_s", 0.0))
-    label = "auto" if config.get("auto_lead") else (f"{lead:g} s" if lead else "0")
-    return label + "".join(f", {name} {float(config[key]):g} rad" for key, name in _REMEDIES if config.get(key))
+    st = safety_settings(config)
+    label = "auto" if st["auto_lead"] else (f"{st['lead_s']:g} s" if st["lead_s"] else "0")
+    return label + "".join(f", {name} {st[key]:g} rad" for key, name in _REMEDIES if st[key])
 
 
 _REMEDIES = (("leash", "leash"), ("stall_release", "release"))
-"""The safety layer's remedies on the goal sent: (config key, label)."""
+"""The safety layer's remedies on the goal sent: (setting, label)."""
 
 
-def _remedy(config: dict[str, Any]) -> tuple[float, float]:
-    return tuple(float(config.get(key) or 0.0) for key, _ in _REMEDIES)  # type: ignore[return-value]
+def _has_remedy(config: dict[str, Any]) -> bool:
+    return any(safety_settings(config)[key] for key, _ in _REMEDIES)
 
 
 def _protocol(config: dict[str, Any]) -> tuple[Any, ...]:
     """What must match for two files' sessions to pair: operators, length, sensors and the lead."""
+    st = safety_settings(config)
     return (
         int(config["seed"]),
         int(config["tests"]),
         float(config.get("seconds", 0.0)),
         tuple(config.get("sensors", ())),
-        float(config.get("lead_s", 0.0)),
-        bool(config.get("auto_lead", False)),
+        st["lead_s"],
+        st["auto_lead"],
     )
 
 
@@ -158,22 +159,22 @@ def remedy_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     by cell and operator seed by seed, with the result of the same protocol (:func:`_protocol`) and no remedy.
     Per cell: ``mean_change`` of ``mse_operator`` (with minus without, rad²) and its bootstrap ``ci``, the seeds
     ``better`` / ``worse``, the ``failures`` (drops and tips) with and without, and ``acted`` (sessions in which the
-    remedy held the goal back at least once). A remedy file without a reference is skipped."""
-    refs = {_protocol(r["config"]): (name, r) for name, r in results.items() if not any(_remedy(r["config"]))}
+    remedy held the goal back at least once), from :func:`~efold_lib.teleop.measure.paired_change`. A remedy file
+    without a reference, and a cell with fewer than 2 paired sessions, are skipped."""
+    refs = {_protocol(r["config"]): (name, r) for name, r in results.items() if not _has_remedy(r["config"])}
     rows = []
     for name, res in results.items():
         cfg = res["config"]
-        if not any(_remedy(cfg)) or _protocol(cfg) not in refs:
+        if not _has_remedy(cfg) or _protocol(cfg) not in refs:
             continue
         ref_name, ref = refs[_protocol(cfg)]
         for key, cell in res["cells"].items():
             if key not in ref["cells"]:
                 continue
-            before = {t["seed"]: t for t in ref["cells"][key]["tests"]}
-            pairs = [(before[t["seed"]], t) for t in cell["tests"] if t.get("seed") in before]
-            if not pairs:
+            change = paired_change(ref["cells"][key]["tests"], cell["tests"])
+            if change is None:
                 continue
-            d = np.array([float(b["mse_operator"]) - float(a["mse_operator"]) for a, b in pairs])
+            pairs = seed_pairs(ref["cells"][key]["tests"], cell["tests"])
             fail = [sum(bool(t.get("dropped")) + bool(t.get("tipped")) for t in side) for side in zip(*pairs)]
             acted = sum(int(t.get("leashed_steps", 0)) > 0 or int(t.get("stall_releases", 0)) > 0 for _, t in pairs)
             sensor, policy = key.split("/", 1)
@@ -184,11 +185,11 @@ def remedy_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
                     "sensor": sensor,
                     "policy": policy,
                     "setting": lead_label(cfg),
-                    "sessions": len(pairs),
-                    "mean_change": float(d.mean()),
-                    "ci": list(bootstrap_mean_ci(d)),
-                    "better": int((d < 0).sum()),
-                    "worse": int((d > 0).sum()),
+                    "sessions": change["tests"],
+                    "mean_change": change["mean_change"],
+                    "ci": list(change["ci"]),
+                    "better": change["better"],
+                    "worse": change["worse"],
                     "failures": fail[1],
                     "failures_reference": fail[0],
                     "acted": int(acted),
