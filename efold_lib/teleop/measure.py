@@ -172,7 +172,7 @@ def table_iv(
     For every sensor and policy, ``tests`` sessions of ``seconds`` s (fast mode); test ``i`` uses operator and
     sensor seed ``seed + i`` (so every cell sees the same operators). Returns (and writes to ``out`` unless
     ``None``) ``{"cells": {"<sensor>/<policy>": {"mse": {mean, std, n}, ..., "drop_rate", "drops", "tests": [...]}},
-    "config": ..., "machine": ...}``. ``keep_traces`` adds each test's goal/angle/true-angle arrays (for plots).
+    "config": ..., "machine": ...}``. ``keep_traces`` adds each test's goal/angle/true-angle/tilt arrays (for plots).
     ``skip_missing``: a policy that does not load (``dense``/``sparse`` before they are trained) is listed under
     ``"missing_policies"`` with the reason instead of failing the table. ``lead_s``: the safety layer's command
     prediction (:attr:`SafetyConfig.lead_s`; 0, the default, is off); with a lead the goal sent runs ahead of the
@@ -221,7 +221,7 @@ def table_iv(
                     runs.append(m)
                     if keep_traces:
                         a = loop.arrays()
-                        traces.setdefault(key, []).append({k: a[k] for k in ("t", "goal", "angle", "true_angle")})
+                        traces.setdefault(key, []).append({k: a[k] for k in ("t", "goal", "angle", "true_angle", "tilt")})
                     if progress is not None:
                         progress(
                             f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}, "

@@ -362,7 +362,7 @@ class SafetyLayer:
             lead = max(-cfg.max_lead, min(cfg.max_lead, velocity * lead_s))
         target = cmd + self._offset + lead
         leashed = released = False
-        here, _ = validate_command(block_angle, math.inf)
+        here = validate_command(block_angle, math.inf)[0] if cfg.leash > 0 or cfg.stall_release > 0 else None
         if cfg.leash > 0 and here is not None:
             target, leashed = leash_target(target, here, cfg.leash)
             self.leashed_steps += leashed
