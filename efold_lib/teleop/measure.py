@@ -221,7 +221,9 @@ def table_iv(
                     runs.append(m)
                     if keep_traces:
                         a = loop.arrays()
-                        traces.setdefault(key, []).append({k: a[k] for k in ("t", "goal", "angle", "true_angle", "tilt")})
+                        traces.setdefault(key, []).append(
+                            {k: a[k] for k in ("t", "goal", "angle", "true_angle", "tilt")}
+                        )
                     if progress is not None:
                         progress(
                             f"{key} test {i + 1}/{tests}: mse {m['mse']:.4f} rad^2, dropped {m['dropped']}, "
