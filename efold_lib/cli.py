@@ -186,6 +186,7 @@ COMMAND_MODULES = (
     "efold_lib.evaluation.cli",
     "efold_lib.sensors.cli",
     "efold_lib.teleop.cli",
+    "efold_lib.teleop.recovery_cli",
     "efold_lib.pong.cli",
     "efold_lib.bench_cli",
 )

@@ -128,6 +128,7 @@ from efold_lib.rotations import quat_yaw as quat_yaw
 from efold_lib.rotations import rotation_distance as rotation_distance
 from efold_lib.rotations import wrap_angle as wrap_angle
 from efold_lib.rotations import z_quat as z_quat
+from efold_lib.sim_state import SimState, check_state
 
 with contextlib.redirect_stderr(io.StringIO()):  # gymnasium_robotics prints an unrelated Adroit notice on import
     from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
@@ -281,6 +282,7 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         self._yaw = 0.0
         self._goal_angle = 0.0
         self._next_initial_angle: float | None = None
+        self._next_state: SimState | None = None
         lo, hi = (-math.pi * self.dense_scale, self.dense_bonus) if reward == "dense" else (-1.0, 0.0)
         x = self.reward_progress * PROGRESS_CAP  # the progress term's largest share either way
         self.reward_range = (lo - x, hi + x if reward == "dense" else hi)
@@ -459,6 +461,10 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.time = self.initial_time
+        if self._next_state is not None:  # a given state (reset option initial_state): no draws, no settling
+            d.qpos[:], d.qvel[:], d.ctrl[:] = self._next_state.qpos, self._next_state.qvel, self._ctrl_center
+            mujoco.mj_forward(m, d)
+            return True
         d.qpos[:] = self.initial_qpos
         d.qvel[:] = self.initial_qvel
         mujoco.mj_forward(m, d)
@@ -481,13 +487,19 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset; ``options`` may hold ``initial_angle`` (rad), ``goal_angle`` (rad) or ``goal_source`` (callable).
 
-        Without a goal option the episode gets upstream's goal: uniform in (-pi, pi), held.
+        Without a goal option the episode gets upstream's goal: uniform in (-pi, pi), held. ``initial_state`` (a
+        :class:`efold_lib.sim_state.SimState` or ``{"qpos", "qvel"}``, checked) starts from that simulator state
+        instead of the settled reset pose, with no initial-pose draws; it excludes ``initial_angle``.
         """
         options = dict(options or {})
-        unknown = set(options) - {"initial_angle", "goal_angle", "goal_source"}
+        unknown = set(options) - {"initial_angle", "goal_angle", "goal_source", "initial_state"}
         if unknown:
             raise ValueError(f"unknown reset options: {sorted(unknown)}")
-        initial = options.get("initial_angle", self.default_initial_angle)
+        state = options.get("initial_state")
+        if state is not None and options.get("initial_angle") is not None:
+            raise ValueError("reset options initial_state and initial_angle exclude each other")
+        self._next_state = None if state is None else check_state(state, self.model.nq, self.model.nv)
+        initial = None if state is not None else options.get("initial_angle", self.default_initial_angle)
         if initial is not None:
             initial = float(initial)
             if not math.isfinite(initial):

@@ -85,6 +85,7 @@ __all__ = [
     "STALL_MIN_STEPS",
     "STALL_STILL",
     "TIPPED_DEG",
+    "true_runs",
     "longest_run",
     "step_metrics",
     "steady_state_error_pct",
@@ -456,6 +457,14 @@ TIPPED_DEG: float = 20.0
 """A block tilted more than this (degrees) from the palm's normal counts as tipped up (the env's ``info["tilt"]``)."""
 
 
+def true_runs(mask: ArrayLike) -> list[tuple[int, int]]:
+    """The runs of consecutive ``True`` steps of a 1-D ``mask``: ``(start, end)`` pairs, ``end`` exclusive, in
+    order."""
+    m = np.asarray(mask, dtype=bool).ravel()
+    edges = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def longest_run(mask: ArrayLike, overlapping: ArrayLike | None = None) -> int:
     """The longest run of consecutive ``True`` steps of a 1-D ``mask`` (steps; 0 for none). With ``overlapping`` (a
     mask of the same length), only the runs that share at least one step with it count."""
@@ -464,11 +473,10 @@ def longest_run(mask: ArrayLike, overlapping: ArrayLike | None = None) -> int:
         o = np.asarray(overlapping, dtype=bool).ravel()
         if o.shape != m.shape:
             raise ValueError(f"longest_run: masks of {m.size} and {o.size} steps")
-    edges = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
     best = 0
-    for start, end in zip(edges[::2], edges[1::2]):
+    for start, end in true_runs(m):
         if overlapping is None or o[start:end].any():
-            best = max(best, int(end - start))
+            best = max(best, end - start)
     return best
 
 

@@ -12,6 +12,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from efold_lib.common import DT
 from efold_lib.env import EfoldBlockEnv, make_env
+from efold_lib.paths import REPO_DIR
+from efold_lib.sim_state import load_bank
 from efold_lib.training.config import TrainConfig
 from efold_lib.training.extensions import (
     ALGOS,
@@ -34,8 +36,18 @@ def make_vec_env(cfg: TrainConfig) -> VecNormalize:
             goal_rate=cfg.goal_rate,
             **reward_kwargs(cfg),
         )
+        bank = None
+        if cfg.recovery_fraction > 0.0:
+            bank = load_bank(REPO_DIR / cfg.recovery_states, env.model.nq, env.model.nv)
         return HumanGoalCurriculum(
-            env, cfg.human_goals, cfg.human_max_speed, cfg.clip_obs, cfg.human_fraction, cfg.jump_fraction
+            env,
+            cfg.human_goals,
+            cfg.human_max_speed,
+            cfg.clip_obs,
+            cfg.human_fraction,
+            cfg.jump_fraction,
+            cfg.recovery_fraction,
+            bank,
         )
 
     if cfg.n_envs > 1:

@@ -150,6 +150,16 @@ class TrainConfig:
     Upstream's one held goal asks for a large step only from the reset pose; these ask for it from a block that has
     been holding a goal, as a large step and the validation's later goals do. 0.0 (every run before this field): none,
     and the episodes' random draws are those of a run without the field."""
+    recovery_fraction: float = 0.0
+    """With ``human_goals``: the share of training episodes that start from a recorded hard moment of a
+    teleoperation session (a state of ``recovery_states``, the block tipped on the palm) instead of the settled
+    reset pose, with a human-like goal that starts at the goal the operator sent then. The policy practises
+    getting the block back from where stalls begin. 0.0 (every run before this field): none, and the episodes'
+    random draws are those of a run without the field."""
+    recovery_states: str = ""
+    """With ``recovery_fraction > 0``: the state bank those episodes start from, a path relative to the repository
+    (:mod:`efold_lib.sim_state`; ``python -m efold_lib recovery-states`` writes one). Not read at a fraction of 0,
+    so ``--recovery-fraction 0`` is a recipe's control. Empty: none."""
     goal_rate: bool = False
     """Give the policy the end effect's rotational speed: the goals get an eighth entry, the goal's rate and the
     block's own (rad/s; :class:`efold_lib.env.EfoldBlockEnv` ``goal_rate``). HER relabels it with the block's rate,
@@ -267,6 +277,22 @@ class TrainConfig:
         if self.her_lead != "rate" and not self.reward_lead_s:
             raise ValueError(f"her_lead {self.her_lead!r} shares the reward lead with HER: it needs reward_lead_s > 0")
 
+    def _validate_episode_shares(self) -> None:
+        """The shares of the training episodes: moving goals, held goals that jump, starts from a state bank."""
+        for name in ("human_fraction", "jump_fraction"):  # shares of the training episodes
+            share = getattr(self, name)
+            if not (isinstance(share, (int, float)) and 0.0 <= float(share) <= 1.0):
+                raise ValueError(f"{name} must be a number in [0, 1], got {share!r}")
+        if self.jump_fraction and not (self.human_goals and float(self.human_fraction) < 1.0):
+            raise ValueError(
+                "jump_fraction > 0 needs human_goals and human_fraction < 1 (it acts on held-goal episodes)"
+            )
+        r = self.recovery_fraction
+        if not (isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= float(r) <= 1.0):
+            raise ValueError(f"recovery_fraction must be a number in [0, 1], got {r!r}")
+        if not isinstance(self.recovery_states, str) or (r and not (self.human_goals and self.recovery_states)):
+            raise ValueError("recovery_fraction > 0 needs human_goals and a recovery_states bank (a path)")
+
     def validate(self) -> None:
         if self.reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be dense or sparse, got {self.reward!r}")
@@ -287,14 +313,7 @@ class TrainConfig:
             raise ValueError(f"target_clip must be one of {', '.join(TARGET_CLIPS)}, got {self.target_clip!r}")
         if not (isinstance(self.sparse_threshold, (int, float)) and 0.0 < float(self.sparse_threshold) < math.pi):
             raise ValueError(f"sparse_threshold must be a number in (0, pi) rad, got {self.sparse_threshold!r}")
-        for name in ("human_fraction", "jump_fraction"):  # shares of the training episodes
-            share = getattr(self, name)
-            if not (isinstance(share, (int, float)) and 0.0 <= float(share) <= 1.0):
-                raise ValueError(f"{name} must be a number in [0, 1], got {share!r}")
-        if self.jump_fraction and not (self.human_goals and float(self.human_fraction) < 1.0):
-            raise ValueError(
-                "jump_fraction > 0 needs human_goals and human_fraction < 1 (it acts on held-goal episodes)"
-            )
+        self._validate_episode_shares()
         if not (
             isinstance(self.human_max_speed, (int, float))
             and not isinstance(self.human_max_speed, bool)

@@ -62,7 +62,10 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
     initial pose (upstream's uniform draw). With ``human_fraction < 1`` each episode
     gets the moving goal with that probability (drawn from the same generator) and
     upstream's held goal otherwise; with ``jump_fraction > 0`` that share of the held-goal episodes gets held goals
-    that jump (:func:`efold_lib.goal_moves.held_jumps`) instead.
+    that jump (:func:`efold_lib.goal_moves.held_jumps`) instead. With ``recovery_fraction > 0`` that share of all
+    episodes starts from a state of the bank ``recovery`` (:class:`efold_lib.sim_state.StateBank`, drawn uniformly)
+    with a human-like goal that starts at the goal recorded with it (wrapped to (-pi, pi]); the draw comes first and
+    only then, so runs at 0.0 keep their random stream.
     """
 
     def __init__(
@@ -73,8 +76,14 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
         clip_obs: float = 200.0,
         human_fraction: float = 1.0,
         jump_fraction: float = 0.0,
+        recovery_fraction: float = 0.0,
+        recovery: Any = None,
     ):
         super().__init__(env)
+        if recovery_fraction > 0.0 and (recovery is None or len(recovery) == 0):
+            raise ValueError("recovery_fraction > 0 needs a state bank with at least one state")
+        self.recovery_fraction = float(recovery_fraction)
+        self.recovery = recovery
         self.human_goals = human_goals
         self.human_fraction = float(human_fraction)
         self.jump_fraction = float(jump_fraction)
@@ -98,7 +107,15 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
                 seed = None
             # the fraction's draw only when there is a mix, so runs at 1.0 keep their random stream
             horizon = (base.max_steps or 1000) + 1
-            if self.human_fraction >= 1.0 or base.np_random.random() < self.human_fraction:
+            if self.recovery_fraction > 0.0 and base.np_random.random() < self.recovery_fraction:
+                i = int(base.np_random.integers(len(self.recovery)))
+                goal_seed = int(base.np_random.integers(2**31 - 1))
+                start = float(np.clip(math.remainder(float(self.recovery.goal[i]), 2 * math.pi), -math.pi, math.pi))
+                options["initial_state"] = self.recovery.state(i)
+                options["goal_source"] = goals_mod.HumanLike(
+                    goal_seed, horizon=horizon, max_speed=self.max_speed, start=start
+                )
+            elif self.human_fraction >= 1.0 or base.np_random.random() < self.human_fraction:
                 goal_seed = int(base.np_random.integers(2**31 - 1))
                 options["goal_source"] = goals_mod.HumanLike(goal_seed, horizon=horizon, max_speed=self.max_speed)
             elif self.jump_fraction > 0.0 and base.np_random.random() < self.jump_fraction:  # no draw at 0.0
