@@ -121,6 +121,7 @@ from gymnasium.utils import EzPickle
 
 from efold_lib.common import DT as DT  # re-exported: `from efold_lib.env import DT`
 from efold_lib.common import MAX_LEAD, SUCCESS_THRESHOLDS, check_reward_lead, finite_or_none
+from efold_lib.env_render import CAMERAS, cached_renderer, camera_view
 from efold_lib.reward_progress import PROGRESS_CAP, check_reward_progress, progress_term
 from efold_lib.rotations import _distance_scalar as _distance_scalar
 from efold_lib.rotations import _quat_mul, _tilt_scalar, _wrap_scalar, _yaw_scalar, turn_about_z, world_z_rate
@@ -154,9 +155,6 @@ _DIVERGENCE_WARNINGS = (
     int(mujoco.mjtWarning.mjWARN_BADQPOS),
     int(mujoco.mjtWarning.mjWARN_BADQVEL),
 )
-
-TOP_CAMERA = {"distance": 0.32, "azimuth": 90.0, "elevation": -90.0}
-SIDE_CAMERA = {"distance": 0.5, "azimuth": 55.0, "elevation": -25.0, "lookat": (1.0, 0.96, 0.14)}
 
 
 class EfoldBlockEnv(MujocoHandBlockEnv):
@@ -631,41 +629,13 @@ class EfoldBlockEnv(MujocoHandBlockEnv):
         Needs an OpenGL context: set ``MUJOCO_GL=egl`` (or ``osmesa``) on a machine without a screen.
         """
         camera = camera or self.camera
-        width = int(width or self.width)
-        height = int(height or self.height)
-        key = (width, height, bool(antialias))
-        renderer = self._renderers.get(key)
-        if renderer is None:
-            vis = self.model.vis.global_
-            vis.offwidth = max(vis.offwidth, width)
-            vis.offheight = max(vis.offheight, height)
-            quality = self.model.vis.quality
-            samples = quality.offsamples
-            if not antialias:  # the renderer reads offsamples once, when it is created
-                quality.offsamples = 0
-            try:
-                renderer = self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
-            finally:
-                quality.offsamples = samples
-        cam = mujoco.MjvCamera()
-        if camera == "top":
-            cam.lookat[:] = self.data.qpos[self._obj_qpos][:3]
-            cam.distance, cam.azimuth, cam.elevation = (
-                TOP_CAMERA["distance"],
-                TOP_CAMERA["azimuth"],
-                TOP_CAMERA["elevation"],
-            )
-        elif camera == "side":
-            cam.lookat[:] = SIDE_CAMERA["lookat"]
-            cam.distance, cam.azimuth, cam.elevation = (
-                SIDE_CAMERA["distance"],
-                SIDE_CAMERA["azimuth"],
-                SIDE_CAMERA["elevation"],
-            )
-        else:
+        if camera not in CAMERAS:
             raise ValueError(f"camera must be 'side' or 'top', got {camera!r}")
+        renderer = cached_renderer(
+            self._renderers, self.model, int(width or self.width), int(height or self.height), antialias
+        )
         self._place_ghost(visible=camera == "side")
-        renderer.update_scene(self.data, camera=cam)
+        renderer.update_scene(self.data, camera=camera_view(camera, self.data.qpos[self._obj_qpos][:3]))
         return renderer.render()
 
     def _place_ghost(self, visible: bool) -> None:
