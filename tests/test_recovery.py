@@ -246,3 +246,24 @@ def test_the_recovery_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
     out = tmp_path / "r.json"
     assert main(["recovery-test", "--states", str(tmp_path / "one.npz"), "--policies", "best", "--out", str(out)]) == 0
     assert out.is_file() and out.with_suffix(".md").read_text().count("| `best` | 1 |") == 1
+
+
+def test_policy_pairs_of_a_table_iv_file_are_paired_by_operator(tmp_path):
+    import json
+
+    from efold_lib.teleop.recovery import pair_markdown, pair_rows
+
+    def cell(mses, stalls, failures):
+        tests = [{"seed": 10 + i, "mse_operator": m, "stalls": s} for i, (m, s) in enumerate(zip(mses, stalls))]
+        return {"tests": tests, "mse_operator": {"mean": float(np.mean(mses))}, "failures": failures}
+
+    res = {
+        "config": {"sensors": ["imu"], "seed": 10, "tests": 3},
+        "cells": {"imu/new": cell([0.1, 0.2, 0.5], [0, 0, 1], 0), "imu/old": cell([0.2, 0.2, 0.9], [0, 1, 1], 2)},
+    }
+    (tmp_path / "t.json").write_text(json.dumps(res))
+    (row,) = pair_rows([tmp_path / "t.json"], [("new", "old"), ("new", "absent")])
+    assert row["change"] == pytest.approx((-0.1 + 0.0 - 0.4) / 3)
+    assert (row["better"], row["worse"], row["stalled"], row["failures"]) == (2, 0, [1, 2], [0, 2])
+    assert row["operators"] == "10-12" and row["ci"][0] <= row["change"] <= row["ci"][1]
+    assert "| imu, 10-12 | `new` | `old` | 0.2667 / 0.4333 | -0.1667" in pair_markdown([row])

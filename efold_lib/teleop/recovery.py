@@ -42,6 +42,8 @@ __all__ = [
     "TEST_OPERATORS",
     "TRAIN_OPERATORS",
     "collect_states",
+    "pair_markdown",
+    "pair_rows",
     "recovery_compare",
     "recovery_markdown",
     "recovery_test",
@@ -290,3 +292,57 @@ def write_recovery(
     )
     atomic_write(out.with_suffix(".md"), head + recovery_markdown(results))
     return out
+
+
+def pair_rows(paths: Sequence[str | os.PathLike[str]], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
+    """For each Table IV result file of ``paths`` and each ``(policy, control)`` of ``pairs`` whose cells it holds:
+    the per-operator change of ``mse_operator`` from the control to the policy
+    (:func:`efold_lib.teleop.measure.paired_change`), both means, the sessions with a stall and the failures."""
+    import json
+
+    from efold_lib.teleop.measure import paired_change
+
+    rows = []
+    for path in paths:
+        res = json.loads(Path(path).read_text())
+        for sensor in res["config"]["sensors"]:
+            for policy, control in pairs:
+                a, b = res["cells"].get(f"{sensor}/{control}"), res["cells"].get(f"{sensor}/{policy}")
+                if a is None or b is None:
+                    continue
+                change = paired_change(a["tests"], b["tests"]) or {}
+                rows.append(
+                    {
+                        "file": Path(path).name,
+                        "sensor": sensor,
+                        "operators": f"{res['config']['seed']}-{res['config']['seed'] + res['config']['tests'] - 1}",
+                        "policy": policy,
+                        "control": control,
+                        "mse_policy": b["mse_operator"]["mean"],
+                        "mse_control": a["mse_operator"]["mean"],
+                        "change": change.get("mean_change", math.nan),
+                        "ci": change.get("ci", [math.nan, math.nan]),
+                        "better": change.get("better", 0),
+                        "worse": change.get("worse", 0),
+                        "stalled": [sum(bool(t.get("stalls")) for t in c["tests"]) for c in (b, a)],
+                        "failures": [c["failures"] for c in (b, a)],
+                    }
+                )
+    return rows
+
+
+def pair_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """:func:`pair_rows` as a Markdown table."""
+    lines = [
+        "| sensor, operators | policy | control | MSE vs operator: policy / control (rad²) | paired change (95 %) "
+        "| better / worse | sessions with a stall | failures |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['sensor']}, {r['operators']} | `{r['policy']}` | `{r['control']}` | {r['mse_policy']:.4f} / "
+            f"{r['mse_control']:.4f} | {r['change']:+.4f} ({r['ci'][0]:+.4f} to {r['ci'][1]:+.4f}) | "
+            f"{r['better']} / {r['worse']} | {r['stalled'][0]} / {r['stalled'][1]} | {r['failures'][0]} / "
+            f"{r['failures'][1]} |"
+        )
+    return "\n".join(lines) + "\n"
