@@ -267,3 +267,17 @@ def test_policy_pairs_of_a_table_iv_file_are_paired_by_operator(tmp_path):
     assert (row["better"], row["worse"], row["stalled"], row["failures"]) == (2, 0, [1, 2], [0, 2])
     assert row["operators"] == "10-12" and row["ci"][0] <= row["change"] <= row["ci"][1]
     assert "| imu, 10-12 | `new` | `old` | 0.2667 / 0.4333 | -0.1667" in pair_markdown([row])
+
+
+def test_the_recipes_training_env_carries_its_bank_and_the_control_reads_none():
+    from efold_lib.training.build import make_vec_env
+
+    rec = recipes.load_recipe("efold-best-recover")
+    for overrides, size in (({}, 451), ({"recovery_fraction": 0.0}, None)):
+        venv = make_vec_env(recipes.config(rec, 1, 1, overrides))
+        cur = venv.venv.envs[0]
+        while not isinstance(cur, HumanGoalCurriculum):
+            cur = cur.env
+        assert (None if cur.recovery is None else len(cur.recovery)) == size
+        assert cur.recovery_fraction == (0.25 if size else 0.0)
+        venv.close()
