@@ -267,6 +267,10 @@ def test_policy_pairs_of_a_table_iv_file_are_paired_by_operator(tmp_path):
     assert (row["better"], row["worse"], row["stalled"], row["failures"]) == (2, 0, [1, 2], [0, 2])
     assert row["operators"] == "10-12" and row["ci"][0] <= row["change"] <= row["ci"][1]
     assert "| imu, 10-12 | `new` | `old` | 0.2667 / 0.4333 | -0.1667" in pair_markdown([row])
+    from efold_lib.teleop.recovery import write_pairs
+
+    text = write_pairs([tmp_path / "t.json"], [("new", "old")], tmp_path / "p.md").read_text()
+    assert "From `t.json`" in text and text.endswith(pair_markdown([row]))
 
 
 def test_the_recipes_training_env_carries_its_bank_and_the_control_reads_none():

@@ -47,6 +47,8 @@ __all__ = [
     "recovery_compare",
     "recovery_markdown",
     "recovery_test",
+    "write_pairs",
+    "write_recovery",
 ]
 
 TRAIN_OPERATORS: tuple[int, int] = (1000, 1100)
@@ -257,7 +259,7 @@ def recovery_markdown(results: Sequence[dict[str, Any]], bank_meta: dict[str, An
         return ""
     lines = [
         "| policy | trials | recovered (95 %) | median steps to goal | dropped | stalled | failed share vs "
-        f"`{results[0]['policy']}` (95 %) | only it / only the reference |",
+        f"`{Path(results[0]['policy']).name}` (95 %) | only it / only the reference |",
         "|---|---:|---|---:|---:|---:|---|---|",
     ]
     for r in results:
@@ -266,7 +268,7 @@ def recovery_markdown(results: Sequence[dict[str, Any]], bank_meta: dict[str, An
         versus = "-" if c is None else f"{c['failed_change']:+.3f} ({c['ci'][0]:+.3f} to {c['ci'][1]:+.3f})"
         only = "-" if c is None else f"{c['only_policy']} / {c['only_reference']}"
         lines.append(
-            f"| `{r['policy']}` | {s['trials']} | {s['recovered_share']:.3f} ({s['recovered_ci'][0]:.3f}-"
+            f"| `{Path(r['policy']).name}` | {s['trials']} | {s['recovered_share']:.3f} ({s['recovered_ci'][0]:.3f}-"
             f"{s['recovered_ci'][1]:.3f}) | {s['steps_to_goal_median']:.0f} | {s['dropped']} | {s['stalled']} | "
             f"{versus} | {only} |"
         )
@@ -332,7 +334,7 @@ def pair_rows(paths: Sequence[str | os.PathLike[str]], pairs: Sequence[tuple[str
 
 
 def pair_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    """:func:`pair_rows` as a Markdown table."""
+    """:func:`pair_rows` as a Markdown table (a policy given as a path is shown by its folder's name)."""
     lines = [
         "| sensor, operators | policy | control | MSE vs operator: policy / control (rad²) | paired change (95 %) "
         "| better / worse | sessions with a stall | failures |",
@@ -340,9 +342,23 @@ def pair_markdown(rows: Sequence[dict[str, Any]]) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r['sensor']}, {r['operators']} | `{r['policy']}` | `{r['control']}` | {r['mse_policy']:.4f} / "
+            f"| {r['sensor']}, {r['operators']} | `{Path(r['policy']).name}` | `{Path(r['control']).name}` | "
+            f"{r['mse_policy']:.4f} / "
             f"{r['mse_control']:.4f} | {r['change']:+.4f} ({r['ci'][0]:+.4f} to {r['ci'][1]:+.4f}) | "
             f"{r['better']} / {r['worse']} | {r['stalled'][0]} / {r['stalled'][1]} | {r['failures'][0]} / "
             f"{r['failures'][1]} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def write_pairs(
+    paths: Sequence[str | os.PathLike[str]], pairs: Sequence[tuple[str, str]], out: str | os.PathLike[str]
+) -> Path:
+    """Render :func:`pair_rows` of ``paths`` into ``out`` (Markdown), with the files it was rendered from."""
+    names = ", ".join(f"`{Path(p).name}`" for p in paths)
+    head = (
+        "# Table IV sessions, policy against its control, paired by operator\n\n"
+        f"From {names}; MSE against the operator's true angle (rad²); interval: 95 % bootstrap of the mean paired "
+        "change; a stall as in `efold_lib.metrics.stall_mask`; failures are drops and blocks turned over.\n\n"
+    )
+    return atomic_write(out, head + pair_markdown(pair_rows(paths, pairs)))
