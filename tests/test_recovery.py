@@ -183,6 +183,8 @@ def test_the_recovery_settings_are_checked_and_the_recipes_control_is_named():
     assert differ == {"recovery_fraction", "recovery_states"}
     control = recipes.config(rec, 1, 1, {"recovery_fraction": 0.0})
     assert run_name(control) == "efold-best-recover-recoveryfraction0-seed1"
+    own = recipes.config(rec, 1, 1, {"recovery_states": "data/recovery/my-bank.npz"})
+    assert run_name(own) == "efold-best-recover-recoverystatesmy-bank-seed1"  # a bank is named by its stem
     # the bank the recipe names is in the repository and fits the model
     from efold_lib.paths import REPO_DIR
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from efold_lib.training.config import TrainConfig
@@ -37,6 +38,8 @@ def _name_value(v: Any) -> str:
         return f"{v:g}"
     if isinstance(v, (list, tuple)):
         return "x".join(map(str, v))
+    if isinstance(v, str) and ("/" in v or v.endswith(".npz")):  # a file (a state bank): its stem, a name still
+        return Path(v).stem
     return str(v)
 
 
