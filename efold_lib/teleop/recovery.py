@@ -22,6 +22,7 @@ other and from Table IV's (0-19 and 100-199): :data:`TRAIN_OPERATORS` and :data:
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Callable, Sequence
@@ -35,7 +36,7 @@ from efold_lib.common import DT, SUCCESS_THRESHOLDS, atomic_write, machine_info,
 from efold_lib.metrics import TIPPED_DEG, stall_mask, true_runs, wilson_interval
 from efold_lib.paths import RESULTS_DIR
 from efold_lib.rotations import wrap_angle
-from efold_lib.sim_state import StateBank
+from efold_lib.sim_state import BANK_ARRAYS, StateBank
 
 __all__ = [
     "RECOVERY_DIR",
@@ -89,7 +90,7 @@ def collect_states(
     env = make_env(reward="dense", max_steps=None, goal_rate=True)
     limit = math.radians(tipped_deg)
     min_steps = max(1, int(round(min_spell_s / DT)))
-    parts: dict[str, list[Any]] = {k: [] for k in ("qpos", "qvel", "goal", "angle", "tilt", "operator")}
+    parts: dict[str, list[Any]] = {k: [] for k in BANK_ARRAYS}
     sessions = 0
     try:
         for sensor in sensors:
@@ -120,9 +121,7 @@ def collect_states(
                         continue
                     for k in range(start, end, int(every)):
                         t, qpos, qvel, goal, angle = seen[k]
-                        for key, v in zip(
-                            ("qpos", "qvel", "goal", "angle", "tilt", "operator"), (qpos, qvel, goal, angle, t, int(op))
-                        ):
+                        for key, v in zip(BANK_ARRAYS, (qpos, qvel, goal, angle, t, int(op))):
                             parts[key].append(v)
                         kept += 1
                 if progress is not None:
@@ -145,15 +144,7 @@ def collect_states(
     }
     if not parts["qpos"]:
         return StateBank.empty(env.model.nq, env.model.nv, meta)
-    return StateBank(
-        np.array(parts["qpos"]),
-        np.array(parts["qvel"]),
-        np.array(parts["goal"], dtype=float),
-        np.array(parts["angle"], dtype=float),
-        np.array(parts["tilt"], dtype=float),
-        np.array(parts["operator"], dtype=np.int64),
-        meta,
-    )
+    return StateBank(*(np.array(parts[k], dtype=np.int64 if k == "operator" else float) for k in BANK_ARRAYS), meta)
 
 
 def recovery_test(
@@ -253,7 +244,7 @@ def recovery_compare(reference: dict[str, Any], other: dict[str, Any]) -> dict[s
     }
 
 
-def recovery_markdown(results: Sequence[dict[str, Any]], bank_meta: dict[str, Any] | None = None) -> str:
+def recovery_markdown(results: Sequence[dict[str, Any]]) -> str:
     """A Markdown table of :func:`recovery_test` results; each after the first is also paired with the first."""
     if not results:
         return ""
@@ -300,8 +291,6 @@ def pair_rows(paths: Sequence[str | os.PathLike[str]], pairs: Sequence[tuple[str
     """For each Table IV result file of ``paths`` and each ``(policy, control)`` of ``pairs`` whose cells it holds:
     the per-operator change of ``mse_operator`` from the control to the policy
     (:func:`efold_lib.teleop.measure.paired_change`), both means, the sessions with a stall and the failures."""
-    import json
-
     from efold_lib.teleop.measure import paired_change
 
     rows = []

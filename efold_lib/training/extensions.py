@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from efold_lib import goals as goals_mod
 from efold_lib.env import EfoldBlockEnv
 from efold_lib.goal_moves import held_jumps
+from efold_lib.rotations import wrap_angle
 from efold_lib.training.her import EfoldHerReplayBuffer
 
 
@@ -110,7 +111,7 @@ class HumanGoalCurriculum(gymnasium.Wrapper):
             if self.recovery_fraction > 0.0 and base.np_random.random() < self.recovery_fraction:
                 i = int(base.np_random.integers(len(self.recovery)))
                 goal_seed = int(base.np_random.integers(2**31 - 1))
-                start = float(np.clip(math.remainder(float(self.recovery.goal[i]), 2 * math.pi), -math.pi, math.pi))
+                start = float(wrap_angle(self.recovery.goal[i]))  # in the generator's (-pi, pi]
                 options["initial_state"] = self.recovery.state(i)
                 options["goal_source"] = goals_mod.HumanLike(
                     goal_seed, horizon=horizon, max_speed=self.max_speed, start=start
